@@ -1,0 +1,22 @@
+"""evade: learned evasion guidance for an escape flight vehicle (Hu et al., IEEE Access 2024).
+
+The physics runs in float64: positions in the geocentric frame are of order 6.4e6 m, where float32's
+spacing is 0.5 m, far coarser than the millimetre the miss distance must keep. Importing evade turns
+on JAX's 64-bit mode for that reason; learners choose their own (float32) dtypes explicitly.
+"""
+
+import os
+import sys
+
+if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    # One XLA host device per core, so that batched engagements can be spread over all of them
+    # (evade.engagement.simulate.shard_batch). Single computations still run on device 0.
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    ).strip()
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+__version__ = "0.1.0"
