@@ -20,3 +20,10 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 __version__ = "0.1.0"
+
+_cache_dir = os.environ.get("EVADE_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "evade", "jax"))
+if _cache_dir.lower() not in ("", "off", "0", "none"):
+    # Compiled engagements are kept between processes: a second `evade simulate` skips the compile.
+    # EVADE_JAX_CACHE=off disables it; any path moves it.
+    jax.config.update("jax_compilation_cache_dir", _cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -106,7 +106,8 @@ class _Carry(NamedTuple):
 
 
 def _advance(params, schedule, carry: _Carry) -> _Carry:
-    """One step; a finished engagement stays as it is."""
+    """One step; a finished engagement stays as it is (under vmap the loop runs until the whole batch
+    has finished)."""
     cmd = scheduled_command(params, schedule, carry.state)
     nxt, accel = step(params, carry.state, cmd)
     end = termination(params, carry.state, nxt)
@@ -122,43 +123,22 @@ def _advance(params, schedule, carry: _Carry) -> _Carry:
     return select(live, new, carry)
 
 
-STEPS_PER_ITERATION = 8
-"""Steps unrolled in one while-loop iteration: amortises the loop's per-iteration cost on CPU.
-A finished engagement is frozen inside the unrolled block, so results do not depend on it."""
-
-
-@partial(jax.jit, static_argnames=("unroll",))
-def run(
-    params: EngagementParams,
-    initial: EngagementState,
-    schedule: sched.CommandSchedule,
-    unroll: int = STEPS_PER_ITERATION,
-) -> Outcome:
+@jax.jit
+def run(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
     """Fly one engagement to its end under an open-loop schedule."""
     zero = jnp.zeros((), bool)
     carry = _Carry(initial, zero, zero, zero, jnp.zeros(3), initial.step)
-
-    def body(c):
-        for _ in range(unroll):
-            c = _advance(params, schedule, c)
-        return c
-
-    c = jax.lax.while_loop(lambda c: ~c.done, body, carry)
+    c = jax.lax.while_loop(lambda c: ~c.done, partial(_advance, params, schedule), carry)
     # A truncated engagement reports its final state; its a_E is taken there, under its last commands.
     accel = jnp.where(c.truncated, efv_acceleration(params, c.state.r_e, c.state.v_e, c.state.efv_cmd), c.efv_accel)
     return outcome(params, c.state, accel, c.steps, c.crashed, c.truncated)
 
 
-@partial(jax.jit, static_argnames=("unroll",))
-def run_batch(
-    params: EngagementParams,
-    initial: EngagementState,
-    schedule: sched.CommandSchedule,
-    unroll: int = STEPS_PER_ITERATION,
-) -> Outcome:
+@jax.jit
+def run_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
     """Fly a batch of engagements: every leaf of every argument carries a leading batch axis (see
     `broadcast`), so the batch may differ in parameters, initial states and schedules."""
-    return jax.vmap(partial(run, unroll=unroll))(params, initial, schedule)
+    return jax.vmap(run)(params, initial, schedule)
 
 
 def fly_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
@@ -220,7 +200,8 @@ def fly(scenario, schedule: "sched.Schedule | None" = None) -> Trajectory:
     cmd_schedule = sched.hold() if schedule is None else schedule.to_jax(scenario.config.simulation.dt_s)
     result = outcome_dict(run(params, initial, cmd_schedule))
     last = int(round(result["time_s"] / scenario.config.simulation.dt_s))
-    states = rollout(params, initial, cmd_schedule, max(last, 1))
+    # Always the full horizon, so that one compiled rollout serves every engagement of a scenario.
+    states = rollout(params, initial, cmd_schedule, scenario.config.max_steps)
     states = jax.tree_util.tree_map(
         lambda first, rest: np.concatenate([np.asarray(first)[None], np.asarray(rest)])[: last + 1],
         initial, states,
