@@ -146,6 +146,9 @@ def fly_batch(params: EngagementParams, initial: EngagementState, schedule: sche
     return run_batch(*shard_batch((params, initial, schedule)))
 
 
+MIN_SHARD_PER_DEVICE = 256
+
+
 def shard_batch(tree):
     """Spread a batch over the host's devices (leading axis) when it divides evenly, so a batched
     call uses every core; a no-op on one device. evade asks XLA for one CPU device per core at import
@@ -153,7 +156,11 @@ def shard_batch(tree):
     devices = jax.devices()
     n = len(devices)
     leaves = jax.tree_util.tree_leaves(tree)
-    if n == 1 or not leaves or jnp.shape(leaves[0])[0] % n:
+    batch = jnp.shape(leaves[0])[0] if leaves else 0
+    # Each while-loop iteration synchronises the devices; below a few hundred engagements per device
+    # that costs more than the second core gives (benchmarks/bench_sim.py: 64 engagements ran 2x
+    # slower sharded).
+    if n == 1 or batch % n or batch < MIN_SHARD_PER_DEVICE * n:
         return tree
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
     return jax.device_put(tree, sharding)
