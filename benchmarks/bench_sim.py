@@ -1,5 +1,5 @@
 """Engagement steps per second: one compiled engagement, and batches of 64, 1024 and 8192 that differ
-in their schedules. Run: `.venv/bin/python benchmarks/bench_sim.py [--repeats N]`.
+in their schedules and share one scenario's parameters. Run: `.venv/bin/python benchmarks/bench_sim.py [--repeats N]`.
 
 Steps are the engagements' own steps (the sum of `Outcome.steps`), not the padded work a batch does
 while its longest engagement finishes. Times are medians over repeats, after a warm-up that compiles.
@@ -68,8 +68,8 @@ def main() -> None:
     }
     best = 0.0
     for n in BATCHES:
-        args_b = sim.shard_batch((sim.broadcast(p, n), sim.broadcast(s0, n), random_schedules(n)))
-        t_b, out_b = median_time(lambda: sim.run_batch(*args_b), args.repeats)
+        batch = (sim.broadcast(s0, n), random_schedules(n))
+        t_b, out_b = median_time(lambda: sim.fly_batch(p, *batch), args.repeats)
         steps = int(np.sum(np.asarray(out_b.steps)))
         rate = steps / t_b
         best = max(best, rate)

@@ -159,7 +159,7 @@ class ScenarioConfig:
         _within("initial.pfv_alpha_deg", self.initial.pfv_alpha_deg, self.pfv.command_limit_deg)
         _within("initial.pfv_beta_deg", self.initial.pfv_beta_deg, self.pfv.command_limit_deg)
         steps = self.simulation.max_time_s / self.simulation.dt_s
-        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        if abs(steps - round(steps)) > 1e-6:
             raise ConfigError(
                 f"simulation.max_time_s = {self.simulation.max_time_s} is not a whole number of steps "
                 f"of simulation.dt_s = {self.simulation.dt_s}"

@@ -203,6 +203,25 @@ def _initial_guess(cfg: ScenarioConfig) -> np.ndarray:
     return np.array([0.0, area_e, thrust, area_p, 0.0, math.radians(i.efv_heading_offset_guess_deg)])
 
 
+def _check_physical(cfg: ScenarioConfig, x, base: EngagementParams, targets: _Targets) -> None:
+    """A root of the equations is not always a vehicle: a negative lift coefficient, for one, solves
+    the lift balance with a negative area. Reject such configs by name."""
+    problems = []
+    if not x[1] > 0:
+        problems.append(f"EFV reference area S_E = {float(x[1]):.4g} m^2 (the lift coefficient at "
+                        f"initial.efv_alpha_deg = {cfg.initial.efv_alpha_deg} deg must be positive)")
+    if not x[3] > 0:
+        problems.append(f"PFV reference area S_P = {float(x[3]):.4g} m^2")
+    if not x[2] >= 0:
+        problems.append(f"PFV thrust T_P = {float(x[2]):.4g} N (initial.pfv_accel_mps2 is more than thrust can give)")
+    r_e = _initial_kinematics(x, _with_unknowns(x, base), targets)[0]
+    h_e = float(frames.altitude_m(r_e, base.earth_radius_m))
+    if not h_e > 0:
+        problems.append(f"EFV initial altitude {h_e:.4g} m (below the ground)")
+    if problems:
+        raise CalibrationError("the calibration has no physical solution for this config: " + "; ".join(problems))
+
+
 def calibrate(cfg: ScenarioConfig) -> tuple[EngagementParams, EngagementState, Calibration]:
     """Solve the six unknowns for cfg; raise CalibrationError if the residual stays above 1e-9."""
     base = _uncalibrated_params(cfg)
@@ -223,6 +242,7 @@ def calibrate(cfg: ScenarioConfig) -> tuple[EngagementParams, EngagementState, C
             f"check [initial] and the vehicles' polars."
         )
     x = jnp.asarray(x)
+    _check_physical(cfg, x, base, targets)
     params = _with_unknowns(x, base)
     r_e, v_e, r_p, v_p = _initial_kinematics(x, params, targets)
     vc0, k1, k2 = _pn_gains(params, r_e, v_e, r_p, v_p, targets)

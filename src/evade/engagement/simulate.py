@@ -134,41 +134,46 @@ def run(params: EngagementParams, initial: EngagementState, schedule: sched.Comm
     return outcome(params, c.state, accel, c.steps, c.crashed, c.truncated)
 
 
-@jax.jit
-def run_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
-    """Fly a batch of engagements: every leaf of every argument carries a leading batch axis (see
-    `broadcast`), so the batch may differ in parameters, initial states and schedules."""
-    return jax.vmap(run)(params, initial, schedule)
-
-
-def fly_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
-    """`run_batch` with the batch spread over all host devices."""
-    return run_batch(*shard_batch((params, initial, schedule)))
-
-
 MIN_SHARD_PER_DEVICE = 256
 
 
-def shard_batch(tree):
-    """Spread a batch over the host's devices (leading axis) when it divides evenly, so a batched
-    call uses every core; a no-op on one device. evade asks XLA for one CPU device per core at import
-    (see evade/__init__.py)."""
+def shard_batch(tree, batch: int):
+    """Spread a batch over the host's devices, so a batched call uses every core: leaves with the
+    leading batch axis are split along it, others (shared parameters) are replicated. A no-op on one
+    device. evade asks XLA for one CPU device per core at import (see evade/__init__.py)."""
     devices = jax.devices()
     n = len(devices)
-    leaves = jax.tree_util.tree_leaves(tree)
-    batch = jnp.shape(leaves[0])[0] if leaves else 0
     # Each while-loop iteration synchronises the devices; below a few hundred engagements per device
     # that costs more than the second core gives (benchmarks/bench_sim.py: 64 engagements ran 2x
     # slower sharded).
     if n == 1 or batch % n or batch < MIN_SHARD_PER_DEVICE * n:
         return tree
-    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-    return jax.device_put(tree, sharding)
+    mesh = Mesh(np.array(devices), ("batch",))
+    split, replicate = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    return jax.tree_util.tree_map(
+        lambda x: jax.device_put(x, split if jnp.ndim(x) and jnp.shape(x)[0] == batch else replicate), tree
+    )
 
 
 def broadcast(tree, n: int):
     """Repeat every leaf of a pytree n times along a new leading axis."""
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
+
+
+@jax.jit
+def run_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
+    """Fly a batch of engagements. `initial` and `schedule` carry a leading batch axis on every leaf
+    (see `broadcast`); `params` either does too, so the batch differs in parameters, or is one
+    unbatched EngagementParams shared by all, which runs about 2.5x faster (its constants stay
+    scalars instead of per-engagement arrays)."""
+    params_axis = None if jnp.ndim(params.dt_s) == 0 else 0
+    return jax.vmap(run, in_axes=(params_axis, 0, 0))(params, initial, schedule)
+
+
+def fly_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
+    """`run_batch` with the batch spread over all host devices."""
+    batch = jnp.shape(initial.step)[0]
+    return run_batch(*shard_batch((params, initial, schedule), batch))
 
 
 @partial(jax.jit, static_argnames=("n_steps",))
