@@ -66,19 +66,23 @@ def main() -> None:
         "single_engagement_steps": single_steps,
         "single_engagement_ms": 1e3 * t_single,
     }
-    best = 0.0
+    best = (0.0, None)
     for n in BATCHES:
         batch = (sim.broadcast(s0, n), random_schedules(n))
-        t_b, out_b = median_time(lambda: sim.fly_batch(p, *batch), args.repeats)
-        steps = int(np.sum(np.asarray(out_b.steps)))
-        rate = steps / t_b
-        best = max(best, rate)
-        result[f"batch_{n}_steps_per_s"] = rate
-        result[f"batch_{n}_ms"] = 1e3 * t_b
+        # Parameters shared by the batch (one scenario), or one copy per engagement (a sweep).
+        for mode, params in (("shared", p), ("per_engagement", sim.broadcast(p, n))):
+            t_b, out_b = median_time(lambda: sim.fly_batch(params, *batch), args.repeats)
+            steps = int(np.sum(np.asarray(out_b.steps)))
+            rate = steps / t_b
+            best = max(best, (rate, f"batch_{n}_{mode}"), key=lambda b: b[0])
+            key = f"batch_{n}_{mode}_params"
+            result[f"{key}_steps_per_s"] = rate
+            result[f"{key}_ms"] = 1e3 * t_b
+            print(f"batch {n:5d}, {mode:14s} params: {rate / 1e6:6.2f} M steps/s ({1e3 * t_b:.1f} ms)",
+                  file=sys.stderr)
         result[f"batch_{n}_escape_fraction"] = float(np.mean(np.asarray(out_b.escaped)))
         result[f"batch_{n}_padding_fraction"] = 1.0 - steps / (n * int(np.max(np.asarray(out_b.steps))))
-        print(f"batch {n:5d}: {rate / 1e6:6.2f} M steps/s ({1e3 * t_b:.1f} ms)", file=sys.stderr)
-    result["batched_steps_per_s"] = best
+    result["batched_steps_per_s"], result["batched_best_case"] = best
     result["peak_rss_mib"] = peak_rss_mib()
     result["goals"] = {"single_steps_per_s": 2e5, "batched_steps_per_s": 5e6, "peak_rss_mib": 2048}
     result["machine"] = machine_info()
