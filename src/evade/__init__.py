@@ -21,6 +21,11 @@ jax.config.update("jax_enable_x64", True)
 
 __version__ = "0.1.0"
 
+import gymnasium  # noqa: E402
+
+if "evade/Escape-v0" not in gymnasium.registry:
+    gymnasium.register("evade/Escape-v0", entry_point="evade.environment.gym:EscapeGymEnv")
+
 _cache_dir = os.environ.get("EVADE_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "evade", "jax"))
 if _cache_dir.lower() not in ("", "off", "0", "none"):
     # Compiled engagements are kept between processes: a second `evade simulate` skips the compile.

@@ -136,15 +136,15 @@ def derivative(params: EngagementParams, efv_cmd, pfv_cmd):
     return f
 
 
-def step(params: EngagementParams, state: EngagementState, efv_cmd):
+def step(params: EngagementParams, state: EngagementState, efv_cmd, integrator=integrate.rk4_step):
     """Advance t_i -> t_{i+1} with the EFV's (already limited) commands for this step: PN from the
-    states at t_i, then classical RK4 with all commands held.
+    states at t_i, then classical RK4 (or another `integrate` step) with all commands held.
 
     Returns (next_state, efv_accel_at_start): the EFV's acceleration at t_i under this step's commands,
     which the closest-approach refinement needs."""
     pfv_cmd = pn_commands(params, state)
     y = Kinematics(state.r_e, state.v_e, state.r_p, state.v_p)
-    y_next, k1 = integrate.rk4_step(derivative(params, efv_cmd, pfv_cmd), y, params.dt_s)
+    y_next, k1 = integrator(derivative(params, efv_cmd, pfv_cmd), y, params.dt_s)
     nxt = EngagementState(*y_next, efv_cmd, pfv_cmd, state.step + 1)
     return nxt, k1.v_e
 

@@ -1,4 +1,6 @@
-"""Classical fourth-order Runge-Kutta over pytrees (scenario page, "One step", item 3)."""
+"""Explicit Runge-Kutta steps over pytrees: classical RK4 for the engagement (scenario page, "One
+step", item 3), and Heun's second-order method, which the virtual engagement may use at half the
+cost."""
 
 import jax
 
@@ -20,3 +22,14 @@ def rk4_step(f, y, dt):
         lambda yi, a, b, c_, d: yi + dt / 6.0 * (a + 2.0 * b + 2.0 * c_ + d), y, k1, k2, k3, k4
     )
     return y_next, k1
+
+
+def heun_step(f, y, dt):
+    """One step of Heun's method (explicit trapezoid, order 2). Returns (y_next, k1) like rk4_step."""
+    k1 = f(y)
+    k2 = f(_axpy(dt, k1, y))
+    y_next = jax.tree_util.tree_map(lambda yi, a, b: yi + 0.5 * dt * (a + b), y, k1, k2)
+    return y_next, k1
+
+
+INTEGRATORS = {"rk4": rk4_step, "heun": heun_step}

@@ -1,0 +1,229 @@
+"""The functional environment (paper Fig. 5; scenario page, "The learning interface").
+
+gymnax-style: an `EscapeEnv` holds only static settings (the virtual engagement's); its
+`reset(key, params) -> (obs, state)` and
+`step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)` are pure,
+jittable and vmappable, and the parameters are data, so a batch of environments may differ in them.
+
+- Observation (8, float32): relative position and velocity of the EFV from the PFV in launch axes and
+  the commands (alpha, heel), each divided by its scale (2000 m, 200 m/s, 16 deg, 90 deg).
+- Action (2,) in [-1, 1]: the change of (alpha, heel) as a fraction of the rate limit. Zero keeps the
+  commands.
+- Reward (paper eqs. 9-13): R_f at the end, plus per step R_pe + R_pv, each with its weight.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from evade.engagement import simulate as sim
+from evade.engagement.dynamics import (
+    EngagementParams,
+    EngagementState,
+    limit_efv_command,
+    line_of_sight,
+    relative_launch,
+    step as engagement_step,
+)
+from evade.environment import randomize
+from evade.environment.virtual import VirtualConfig, prospective_outcome
+
+OBS_SIZE = 8
+ACTION_SIZE = 2
+
+PV_POTENTIAL, PV_PROSPECTIVE, PV_NONE = 0, 1, 2
+PV_MODES = {"potential": PV_POTENTIAL, "prospective": PV_PROSPECTIVE, "none": PV_NONE}
+"""How R_pv is formed from the virtual engagement's outcome:
+- potential (default): R_pv(t) = Phi(t) - Phi(t-1), Phi = R_f of the prospective outcome, and
+  Phi = 0 once the episode has ended: potential-based shaping, whose sum telescopes to -Phi(t0), so
+  per-step errors cannot pile up and the optimal policy is unchanged;
+- prospective: R_pv(t) = Phi(t) / n_ref, the prospective final reward itself every step, scaled by the
+  reference episode length (the paper's literal reading; its sum grows with the episode's length);
+- none: no R_pv (R_f and R_pe only)."""
+
+
+class RewardParams(NamedTuple):
+    """Weights and constants of the reward (paper eqs. 9-13)."""
+
+    final_weight: jnp.ndarray  # weight of R_f
+    pe_weight: jnp.ndarray  # weight of R_pe
+    pv_weight: jnp.ndarray  # weight of R_pv
+    pv_mode: jnp.ndarray  # int, one of PV_MODES
+    speed_gain: jnp.ndarray  # K_v when escaped (10)
+    distance_gain_m: jnp.ndarray  # the 30.0 of eq. 10 (K_d times this)
+    prospective_steps: jnp.ndarray  # n_ref of the "prospective" mode
+
+
+def reward_params(
+    final_weight: float = 1.0, pe_weight: float = 1.0, pv_weight: float = 1.0, pv_mode: str = "potential",
+    speed_gain: float = 10.0, distance_gain_m: float = 30.0, prospective_steps: float = 1200.0,
+) -> RewardParams:
+    if pv_mode not in PV_MODES:
+        raise ValueError(f"pv_mode = {pv_mode!r}; allowed: {', '.join(PV_MODES)}")
+    f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
+    return RewardParams(f(final_weight), f(pe_weight), f(pv_weight), jnp.asarray(PV_MODES[pv_mode], jnp.int32),
+                        f(speed_gain), f(distance_gain_m), f(prospective_steps))
+
+
+class ObsScale(NamedTuple):
+    position_m: jnp.ndarray
+    velocity_mps: jnp.ndarray
+    alpha_rad: jnp.ndarray
+    heel_rad: jnp.ndarray
+
+
+class EnvParams(NamedTuple):
+    engagement: EngagementParams
+    initial: EngagementState  # the calibrated initial state (Table 4)
+    reward: RewardParams
+    randomization: randomize.RandomizationParams
+    obs_scale: ObsScale
+    initial_prospective: sim.Outcome  # the virtual engagement from the calibrated initial state
+    initial_potential: jnp.ndarray  # its Phi
+
+
+class EnvState(NamedTuple):
+    engagement: EngagementState
+    prospective: sim.Outcome  # the latest virtual engagement's outcome
+    potential: jnp.ndarray  # Phi: R_f of that outcome; 0 once the episode has ended
+    los_angle_rad: jnp.ndarray  # sqrt(eps^2 + eta^2) at this state
+    done: jnp.ndarray  # the episode has ended (terminated or truncated)
+
+
+def observation(params: EnvParams, state: EngagementState) -> jnp.ndarray:
+    delta, w = relative_launch(params.engagement, state.r_e, state.v_e, state.r_p, state.v_p)
+    s = params.obs_scale
+    return jnp.concatenate([
+        delta / s.position_m, w / s.velocity_mps,
+        jnp.stack([state.efv_cmd[0] / s.alpha_rad, state.efv_cmd[1] / s.heel_rad]),
+    ]).astype(jnp.float32)
+
+
+def final_reward(rp: RewardParams, o: sim.Outcome) -> jnp.ndarray:
+    """R_f = K_v v_E(t_{n-1}) + K_d 30 (eq. 10), K_v = 10 if the evasion distance > 30 m, else 0,
+    K_d = clip(d/30, 0, 1) (eq. 11); 0 for a crash (scenario page, "The floor")."""
+    k_v = jnp.where(o.evasion_distance_m > 30.0, rp.speed_gain, 0.0)
+    k_d = jnp.clip(o.evasion_distance_m / 30.0, 0.0, 1.0)
+    return jnp.where(o.crashed, 0.0, k_v * o.residual_velocity_mps + k_d * rp.distance_gain_m)
+
+
+def los_angle_rad(params: EnvParams, state: EngagementState):
+    los = line_of_sight(params.engagement, state)
+    return jnp.sqrt(los.eps_rad**2 + los.eta_rad**2)
+
+
+INFO_KEYS = sim.Outcome._fields
+"""The outcome keys of `info`, the same as `evade simulate --json`."""
+
+
+class EscapeEnv:
+    """The escape-and-pursuit environment. Hashable and static: pass it to jit as a static argument
+    or close over it."""
+
+    def __init__(self, virtual: VirtualConfig | None = None):
+        self.virtual = virtual if virtual is not None else VirtualConfig()
+
+    def __hash__(self):
+        return hash(self.virtual)
+
+    def __eq__(self, other):
+        return isinstance(other, EscapeEnv) and other.virtual == self.virtual
+
+    def __repr__(self):
+        return f"EscapeEnv({self.virtual})"
+
+    num_actions = ACTION_SIZE
+    obs_size = OBS_SIZE
+
+    def default_params(self, scenario, reward: RewardParams | None = None,
+                       randomization: randomize.RandomizationParams | None = None) -> EnvParams:
+        """Environment parameters for a calibrated scenario; defaults follow the scenario page."""
+        cfg = scenario.config
+        rp = reward if reward is not None else reward_params()
+        o0 = jax.jit(prospective_outcome, static_argnums=1)(scenario.params, self.virtual, scenario.initial_state)
+        return EnvParams(
+            engagement=scenario.params,
+            initial=scenario.initial_state,
+            reward=rp,
+            randomization=randomization if randomization is not None else randomize.off(),
+            obs_scale=ObsScale(
+                jnp.asarray(2000.0), jnp.asarray(200.0),
+                jnp.radians(jnp.asarray(cfg.efv.alpha_limit_deg)), jnp.radians(jnp.asarray(cfg.efv.heel_limit_deg)),
+            ),
+            initial_prospective=o0,
+            initial_potential=final_reward(rp, o0),
+        )
+
+    def refresh_due(self, t):
+        """Whether a batch's agent step number t re-flies the virtual engagement."""
+        return t % self.virtual.refresh_every == 0
+
+    def reset(self, key, params: EnvParams):
+        """The initial state (randomised when params.randomization is on) and its observation.
+
+        The prospective outcome of the initial state is the calibrated state's, flown once in
+        `default_params`, so that a reset costs no virtual engagement (an auto-resetting batch would
+        otherwise pay one every step). For a randomised start it is a constant of the episode until the
+        first refresh; a constant potential at the start shifts the return by a constant and leaves
+        the optimal policy unchanged."""
+        eng = randomize.initial_state(key, params.engagement, params.initial, params.randomization)
+        state = EnvState(eng, params.initial_prospective, params.initial_potential,
+                         los_angle_rad(params, eng), jnp.zeros((), bool))
+        return observation(params, eng), state
+
+    def step(self, key, state: EnvState, action, params: EnvParams, refresh=True):
+        """One step of Fig. 3 with the agent's action as stage 1. Not auto-resetting (see
+        `step_autoreset`).
+
+        `refresh` re-flies the virtual engagement from the new state (a scalar shared by a batch keeps
+        it a real branch under vmap: see `refresh_due`). `info` carries every key of
+        `evade simulate --json` (the outcome so far; final when the episode ends), the prospective
+        outcome as prospective_*, and the reward terms."""
+        del key  # the dynamics are deterministic; the key is part of the gymnax signature
+        ep = params.engagement
+        prev = state.engagement
+        delta = jnp.clip(jnp.asarray(action, jnp.float64), -1.0, 1.0) * ep.efv_rate_limit_rad
+        cmd = limit_efv_command(ep, prev.efv_cmd, delta)
+        nxt, accel = engagement_step(ep, prev, cmd)
+        end = sim.termination(ep, prev, nxt)
+        last = jax.tree_util.tree_map(lambda a, b: jnp.where(end.ended, a, b), prev, nxt)
+        # The outcome if the episode ends here: values at t_{n-1} (or the final state when truncated).
+        o = sim.outcome(ep, last, accel, nxt.step, end.crashed, end.truncated)
+        rp = params.reward
+
+        def fly():
+            p = prospective_outcome(ep, self.virtual, nxt)
+            return p, final_reward(rp, p)
+
+        prospective, phi = jax.lax.cond(refresh, fly, lambda: (state.prospective, state.potential))
+        r_f = jnp.where(end.ended, final_reward(rp, o), 0.0)
+        theta = los_angle_rad(params, nxt)
+        r_pe = (theta - state.los_angle_rad) / ep.dt_s
+        phi_next = jnp.where(end.ended, 0.0, phi)
+        r_pv = jnp.select(
+            [rp.pv_mode == PV_POTENTIAL, rp.pv_mode == PV_PROSPECTIVE],
+            [phi_next - state.potential, phi / rp.prospective_steps],
+            0.0,
+        )
+        reward = rp.final_weight * r_f + rp.pe_weight * r_pe + rp.pv_weight * r_pv
+        done = end.ended | end.truncated
+        new_state = EnvState(nxt, prospective, phi_next, theta, done)
+        info = dict(o._asdict())
+        info.update({f"prospective_{k}": v for k, v in prospective._asdict().items()})
+        info.update(reward_final=r_f, reward_pe=r_pe, reward_pv=r_pv)
+        return observation(params, nxt), new_state, reward, end.ended, end.truncated, info
+
+    def step_autoreset(self, key, state: EnvState, action, params: EnvParams, refresh=True):
+        """`step`, then a reset where the episode ended: the returned obs and state are the new
+        episode's, and info["final_observation"] is the last one of the old (the learners' form)."""
+        key_step, key_reset = jax.random.split(key)
+        obs, nxt, reward, terminated, truncated, info = self.step(key_step, state, action, params, refresh)
+        obs_reset, state_reset = self.reset(key_reset, params)
+        done = terminated | truncated
+        info = dict(info, final_observation=obs)
+        nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_reset, nxt)
+        obs = jnp.where(done, obs_reset, obs)
+        return obs, nxt, reward, terminated, truncated, info

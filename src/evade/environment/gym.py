@@ -1,0 +1,163 @@
+"""The Gymnasium face of the environment, so the ecosystem (Stable-Baselines3, CleanRL) can use it.
+
+`gymnasium.make("evade/Escape-v0")` (registered by `import evade`) gives `EscapeGymEnv`, one
+environment stepped from Python through the compiled core; `EscapeVectorEnv` steps a whole batch in
+one compiled call. Actions outside [-1, 1] are clipped, as Gymnasium users expect; NaN or infinite
+actions raise ValueError.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from evade.engagement.config import ScenarioConfig
+from evade.engagement.scenario import Scenario, build_scenario
+from evade.environment.env import ACTION_SIZE, INFO_KEYS, OBS_SIZE, EscapeEnv, RewardParams
+from evade.environment.randomize import RandomizationParams
+from evade.environment.virtual import VirtualConfig
+
+ENV_ID = "evade/Escape-v0"
+
+_BOOL_KEYS = {"escaped", "crashed", "truncated", "prospective_escaped", "prospective_crashed",
+              "prospective_truncated"}
+_INT_KEYS = {"steps", "prospective_steps"}
+
+
+OBS_BOUND = np.array([100.0] * 3 + [50.0] * 3 + [1.0] * 2, np.float32)
+"""Bounds of the scaled observation: relative position / 2000 m (100 is 200 km, beyond any 60 s
+engagement here), relative velocity / 200 m/s (50 is 10 km/s), and the commands / their limits."""
+
+
+def _observation_space() -> spaces.Box:
+    return spaces.Box(-OBS_BOUND, OBS_BOUND, (OBS_SIZE,), np.float32)
+
+
+def _action_space() -> spaces.Box:
+    return spaces.Box(-1.0, 1.0, (ACTION_SIZE,), np.float32)
+
+
+def _check_action(action, shape) -> np.ndarray:
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != shape:
+        raise ValueError(f"action has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, got {a.tolist()} (NaN or infinite entries)")
+    return np.clip(a, -1.0, 1.0)
+
+
+def _python_info(info: dict) -> dict:
+    out = {}
+    for k, v in info.items():
+        if k == "final_observation":
+            continue
+        v = np.asarray(v)
+        out[k] = bool(v) if k in _BOOL_KEYS else int(v) if k in _INT_KEYS else float(v)
+    return out
+
+
+class _Base:
+    def _setup(self, scenario, virtual, reward, randomization):
+        if scenario is None:
+            scenario = build_scenario()
+        elif isinstance(scenario, ScenarioConfig):
+            scenario = build_scenario(scenario)
+        elif not isinstance(scenario, Scenario):
+            raise TypeError(f"scenario must be a Scenario or ScenarioConfig, got {type(scenario).__name__}")
+        self.scenario = scenario
+        self.core = EscapeEnv(virtual)
+        self.params = self.core.default_params(scenario, reward, randomization)
+
+
+class EscapeGymEnv(_Base, gymnasium.Env):
+    """One escape-and-pursuit engagement per episode, stepped from Python."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario: Scenario | ScenarioConfig | None = None, virtual: VirtualConfig | None = None,
+                 reward: RewardParams | None = None, randomization: RandomizationParams | None = None):
+        self._setup(scenario, virtual, reward, randomization)
+        self.observation_space = _observation_space()
+        self.action_space = _action_space()
+        self._reset = jax.jit(self.core.reset)
+        self._step = jax.jit(self.core.step)
+        self._state = None
+        self._t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        key = jax.random.PRNGKey(int(self.np_random.integers(0, 2**31 - 1)))
+        obs, self._state = self._reset(key, self.params)
+        self._t = 0
+        return np.asarray(obs), {}
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if bool(self._state.done):
+            raise RuntimeError("the episode has ended: call reset()")
+        a = _check_action(action, (ACTION_SIZE,))
+        self._t += 1
+        refresh = jnp.asarray(self.core.refresh_due(self._t))
+        obs, self._state, reward, terminated, truncated, info = self._step(
+            jax.random.PRNGKey(0), self._state, jnp.asarray(a), self.params, refresh
+        )
+        return np.asarray(obs), float(reward), bool(terminated), bool(truncated), _python_info(info)
+
+
+class EscapeVectorEnv(_Base, VectorEnv):
+    """num_envs engagements stepped together in one compiled call, auto-resetting in the same step
+    (the final observation and info of an ended episode are in infos["final_obs"] and
+    infos["final_info"])."""
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, scenario: Scenario | ScenarioConfig | None = None,
+                 virtual: VirtualConfig | None = None, reward: RewardParams | None = None,
+                 randomization: RandomizationParams | None = None, seed: int = 0):
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs!r} must be a positive integer")
+        self._setup(scenario, virtual, reward, randomization)
+        self.num_envs = num_envs
+        self.single_observation_space = _observation_space()
+        self.single_action_space = _action_space()
+        self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, num_envs)
+        core = self.core
+        self._reset = jax.jit(jax.vmap(core.reset, in_axes=(0, None)))
+        self._step = jax.jit(jax.vmap(core.step_autoreset, in_axes=(0, 0, 0, None, None)))
+        self._key = jax.random.PRNGKey(seed)
+        self._state = None
+        self._t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._key = jax.random.PRNGKey(seed)
+        self._key, sub = jax.random.split(self._key)
+        obs, self._state = self._reset(jax.random.split(sub, self.num_envs), self.params)
+        self._t = 0
+        return np.asarray(obs), {}
+
+    def step(self, actions):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        a = _check_action(actions, (self.num_envs, ACTION_SIZE))
+        self._t += 1
+        self._key, sub = jax.random.split(self._key)
+        refresh = jnp.asarray(self.core.refresh_due(self._t))
+        obs, self._state, reward, terminated, truncated, info = self._step(
+            jax.random.split(sub, self.num_envs), self._state, jnp.asarray(a), self.params, refresh
+        )
+        terminated, truncated = np.asarray(terminated), np.asarray(truncated)
+        infos = {k: np.asarray(v) for k, v in info.items() if k != "final_observation"}
+        done = terminated | truncated
+        if done.any():
+            infos["final_obs"] = np.asarray(info["final_observation"])
+            infos["_final_obs"] = done
+        return np.asarray(obs), np.asarray(reward), terminated, truncated, infos
