@@ -54,9 +54,8 @@ def _check_action(action, shape) -> np.ndarray:
 
 def _python_info(info: dict) -> dict:
     out = {}
+    info = jax.device_get({k: v for k, v in info.items() if k != "final_observation"})  # one transfer
     for k, v in info.items():
-        if k == "final_observation":
-            continue
         v = np.asarray(v)
         out[k] = bool(v) if k in _BOOL_KEYS else int(v) if k in _INT_KEYS else float(v)
     return out
@@ -87,7 +86,9 @@ class EscapeGymEnv(_Base, gymnasium.Env):
         self.action_space = _action_space()
         self._reset = jax.jit(self.core.reset)
         self._step = jax.jit(self.core.step)
+        self._key = jax.random.PRNGKey(0)  # unused by the deterministic dynamics
         self._state = None
+        self._done = False
         self._t = 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -95,19 +96,22 @@ class EscapeGymEnv(_Base, gymnasium.Env):
         key = jax.random.PRNGKey(int(self.np_random.integers(0, 2**31 - 1)))
         obs, self._state = self._reset(key, self.params)
         self._t = 0
+        self._done = False
         return np.asarray(obs), {}
 
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        if bool(self._state.done):
+        if self._done:
             raise RuntimeError("the episode has ended: call reset()")
         a = _check_action(action, (ACTION_SIZE,))
         self._t += 1
         refresh = jnp.asarray(self.core.refresh_due(self._t))
         obs, self._state, reward, terminated, truncated, info = self._step(
-            jax.random.PRNGKey(0), self._state, jnp.asarray(a), self.params, refresh
+            self._key, self._state, jnp.asarray(a), self.params, refresh
         )
+        obs, reward, terminated, truncated = jax.device_get((obs, reward, terminated, truncated))
+        self._done = bool(terminated) or bool(truncated)
         return np.asarray(obs), float(reward), bool(terminated), bool(truncated), _python_info(info)
 
 
