@@ -54,14 +54,7 @@ def cmd_simulate(args) -> int:
         for path in figures.plot_engagement(scenario, traj, Path(args.plot), "engagement",
                                             "no manoeuvre" if schedule is None else Path(args.schedule).name):
             _log(f"wrote {path}")
-    out = traj.outcome
-    if args.json:
-        print(json.dumps(out))
-    else:
-        width = max(len(k) for k in out)
-        print("engagement outcome")
-        for k, v in out.items():
-            print(f"  {k:<{width}}  {v:.9g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+    _print_outcome(traj.outcome, args.json, "engagement outcome")
     return 0
 
 
@@ -69,6 +62,64 @@ def cmd_reproduce(args) -> int:
     from evade.experiments.reproduce import reproduce
 
     reproduce(Path(args.out), _load_scenario(args.scenario), log=_log)
+    return 0
+
+
+def _print_outcome(out: dict, as_json: bool, title: str) -> None:
+    if as_json:
+        print(json.dumps(out))
+        return
+    width = max(len(k) for k in out)
+    print(title)
+    for k, v in out.items():
+        print(f"  {k:<{width}}  {v:.9g}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+
+
+def cmd_train_ppo(args) -> int:
+    from evade.experiments.training import RunError, train_ppo
+    from evade.learners.checkpoint import CheckpointError
+    from evade.learners.networks import parse_arch
+    from evade.learners.ppo import PPOConfig
+
+    try:
+        arch = parse_arch(args.arch)
+        config = PPOConfig(arch=arch, total_steps=args.steps, num_envs=args.num_envs,
+                           rollout_steps=args.rollout_steps)
+        if not args.lr0 > 0:
+            raise ValueError(f"--lr0 {args.lr0} must be positive")
+        if not args.k >= 0:
+            raise ValueError(f"--k {args.k} must be >= 0")
+        if args.checkpoint_every < 1:
+            raise ValueError(f"--checkpoint-every {args.checkpoint_every} must be >= 1")
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    scenario = _load_scenario(args.scenario)
+    _log(f"evade train ppo: arch {arch}, lr0 {args.lr0}, k {args.k}, {config.total_steps:,} steps "
+         f"({config.num_updates} updates of {config.batch_size}), seed {args.seed} -> {args.out}")
+    try:
+        result = train_ppo(Path(args.out), scenario, config, args.lr0, args.k, args.seed, resume=args.resume,
+                           checkpoint_every=args.checkpoint_every)
+    except (RunError, CheckpointError) as err:
+        raise UsageError(str(err)) from err
+    _log(f"done: {result['updates']} updates, {result['episodes']} episodes; checkpoint in {args.out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from evade.experiments import figures
+    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.checkpoint import CheckpointError
+
+    try:
+        agent = load_agent(args.agent)
+    except CheckpointError as err:
+        raise UsageError(str(err)) from err
+    _log(f"evade evaluate: {agent.path} (update {agent.meta.get('update')})")
+    traj = fly_agent(agent)
+    if args.plot:
+        for path in figures.plot_engagement(agent.scenario, traj, Path(args.plot), "agent", f"agent {agent.path.parent.name}"):
+            _log(f"wrote {path}")
+    _print_outcome(traj.outcome, args.json, "agent outcome (deterministic policy)")
     return 0
 
 
@@ -85,6 +136,28 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     sim.add_argument("--plot", metavar="DIR", help="write trajectory, distance and command figures (PNG)")
     sim.set_defaults(func=cmd_simulate)
+
+    train = sub.add_parser("train", help="train a learner")
+    train_sub = train.add_subparsers(dest="algo", required=True)
+    ppo = train_sub.add_parser("ppo", help="PPO (paper eq. 14 learning-rate schedule)")
+    ppo.add_argument("--arch", default="256,256,256", help="actor hidden layers (Table 1), e.g. 64,64")
+    ppo.add_argument("--lr0", type=float, default=1e-3, help="l_B of eq. 14 (Table 2: 1e-3 or 1e-4)")
+    ppo.add_argument("--k", type=float, default=2.0, help="exponent k of eq. 14 (Table 2: 2 or 3)")
+    ppo.add_argument("--steps", type=int, default=3_500_000, help="environment steps S_T (default 3.5M)")
+    ppo.add_argument("--seed", type=int, default=0)
+    ppo.add_argument("--num-envs", type=int, default=64, help="parallel environments")
+    ppo.add_argument("--rollout-steps", type=int, default=64, help="steps per environment per update")
+    ppo.add_argument("--checkpoint-every", type=int, default=10, metavar="N", help="updates between checkpoints")
+    ppo.add_argument("--scenario", metavar="FILE.toml", help="scenario config (default: the scenario page's)")
+    ppo.add_argument("--out", required=True, metavar="DIR", help="run directory")
+    ppo.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    ppo.set_defaults(func=cmd_train_ppo)
+
+    ev = sub.add_parser("evaluate", help="fly a trained agent deterministically through one engagement")
+    ev.add_argument("--agent", required=True, metavar="PATH", help="a run's --out directory or its checkpoint file")
+    ev.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    ev.add_argument("--plot", metavar="DIR", help="write trajectory, distance and command figures (PNG)")
+    ev.set_defaults(func=cmd_evaluate)
 
     rep = sub.add_parser("reproduce", help="run the paper's pipeline and write its tables and figures")
     rep.add_argument("--out", default="results", metavar="DIR", help="output folder (default: results/)")

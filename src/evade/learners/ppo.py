@@ -1,0 +1,280 @@
+"""Proximal policy optimisation, PureJaxRL-style: `init` and `train_chunk` are pure and jit end to end;
+vmapped, they train many seeds and learning-rate schedules in one compiled call.
+
+The learning rate follows the paper's eq. 14, l_C = l_B ((S_T - S_E) / S_T)^k, with S_E counted in
+environment steps; l_B and k are data (`Schedule`), so configurations that share an architecture
+batch together. The inner steps (rollout, advantages, loss, update) are top-level functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from evade.environment.env import EnvParams, EnvState, EscapeEnv
+from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO's settings. Those the paper gives are its Tables 1 and 2; the others are ours."""
+
+    arch: tuple[int, ...] = (256, 256, 256)
+    """Actor hidden layers (Table 1, ReLU); the critic uses the same."""
+    total_steps: int = 3_500_000
+    """S_T: environment steps of the whole run (the paper's 3.5M)."""
+    num_envs: int = 64
+    """Parallel environments. 64 keeps a 3.5M-step run's virtual engagements affordable on 2 cores
+    while giving 64 episodes per ~1200-step horizon of decorrelated data."""
+    rollout_steps: int = 64
+    """Steps per environment per update: a batch of num_envs * rollout_steps = 4096 steps."""
+    epochs: int = 4
+    """Passes over each batch (the common PPO default)."""
+    minibatches: int = 4
+    """Minibatches per epoch (1024 steps each)."""
+    gamma: float = 0.999
+    """Discount. Episodes are ~1200 steps and the reward that matters (R_f) comes at the end: with
+    0.99 it would be discounted by 1e-5 at the start; 0.999 keeps 0.3."""
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    """Entropy bonus; 0 because the log-std is learned and the rate limit already bounds actions."""
+    max_grad_norm: float = 0.5
+    normalize_obs: bool = True
+    """Running mean/std normalisation of observations (stored in checkpoints)."""
+    reward_scale: float = 0.01
+    """Rewards are multiplied by this before learning: R_f is ~500-700, the per-step terms ~0.1-1."""
+    init_log_std: float = -0.5
+    """Initial log-std of the Gaussian policy (std 0.61 of the full rate)."""
+
+    def __post_init__(self):
+        for name in ("total_steps", "num_envs", "rollout_steps", "epochs", "minibatches"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"ppo.{name} = {v!r} must be a positive integer")
+        if (self.num_envs * self.rollout_steps) % self.minibatches:
+            raise ValueError(f"ppo.minibatches = {self.minibatches} must divide num_envs * rollout_steps "
+                             f"= {self.num_envs * self.rollout_steps}")
+        if self.total_steps < self.batch_size:
+            raise ValueError(f"ppo.total_steps = {self.total_steps} is less than one batch ({self.batch_size})")
+        for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0), ("clip_eps", 0.0, 1.0)):
+            v = getattr(self, name)
+            if not lo < v <= hi:
+                raise ValueError(f"ppo.{name} = {v!r} must be in ({lo}, {hi}]")
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_steps // self.batch_size
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["arch"] = list(self.arch)
+        return d
+
+
+class Schedule(NamedTuple):
+    """Eq. 14's l_B and k, as data."""
+
+    lr0: jnp.ndarray
+    k: jnp.ndarray
+
+
+def learning_rate(schedule: Schedule, env_steps, total_steps):
+    """Eq. 14: l_C = l_B ((S_T - S_E)/S_T)^k."""
+    frac = jnp.clip((total_steps - env_steps) / total_steps, 0.0, 1.0)
+    return schedule.lr0 * frac**schedule.k
+
+
+class ObsNorm(NamedTuple):
+    mean: jnp.ndarray
+    var: jnp.ndarray
+    count: jnp.ndarray
+
+
+class TrainState(NamedTuple):
+    params: dict  # {"actor": ..., "critic": ...}
+    opt_state: optax.OptState
+    obs_norm: ObsNorm
+    env_state: EnvState
+    obs: jnp.ndarray
+    key: jnp.ndarray
+    update: jnp.ndarray  # updates done
+    t: jnp.ndarray  # agent steps of the batch done (the virtual engagement's refresh clock)
+
+
+class Transition(NamedTuple):
+    obs: jnp.ndarray
+    action: jnp.ndarray
+    log_prob: jnp.ndarray
+    value: jnp.ndarray
+    reward: jnp.ndarray
+    done: jnp.ndarray
+    # episode outcome where done (for metrics)
+    evasion_distance_m: jnp.ndarray
+    residual_velocity_mps: jnp.ndarray
+    escaped: jnp.ndarray
+
+
+def normalize(norm: ObsNorm, obs, enabled: bool):
+    if not enabled:
+        return obs
+    return (obs - norm.mean) / jnp.sqrt(norm.var + 1e-8)
+
+
+def update_norm(norm: ObsNorm, batch) -> ObsNorm:
+    """Merge a batch's moments into the running ones (parallel Welford)."""
+    b_mean = batch.mean(axis=0)
+    b_var = batch.var(axis=0)
+    b_count = batch.shape[0]
+    delta = b_mean - norm.mean
+    tot = norm.count + b_count
+    mean = norm.mean + delta * b_count / tot
+    m2 = norm.var * norm.count + b_var * b_count + delta**2 * norm.count * b_count / tot
+    return ObsNorm(mean, m2 / tot, tot)
+
+
+class PPO:
+    """One PPO learner: static settings (config, environment); its methods are pure functions."""
+
+    def __init__(self, config: PPOConfig, env: EscapeEnv):
+        self.config = config
+        self.env = env
+        self.actor = GaussianActor(config.arch, init_log_std=config.init_log_std)
+        self.critic = Critic(config.arch)
+
+    def optimizer(self, schedule: Schedule):
+        c = self.config
+        grads_per_update = c.epochs * c.minibatches
+
+        def lr(count):
+            return learning_rate(schedule, (count // grads_per_update) * c.batch_size, c.total_steps)
+
+        return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(lr, eps=1e-5))
+
+    def init(self, key, env_params: EnvParams, schedule: Schedule) -> TrainState:
+        c = self.config
+        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        dummy = jnp.zeros((self.env.obs_size,), jnp.float32)
+        params = {"actor": self.actor.init(k_actor, dummy), "critic": self.critic.init(k_critic, dummy)}
+        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_env, c.num_envs), env_params)
+        norm = ObsNorm(jnp.zeros(self.env.obs_size, jnp.float32), jnp.ones(self.env.obs_size, jnp.float32),
+                       jnp.asarray(1e-4, jnp.float32))
+        zero = jnp.zeros((), jnp.int32)
+        return TrainState(params, self.optimizer(schedule).init(params), norm, env_state, obs, key, zero, zero)
+
+    def policy(self, params, norm: ObsNorm, obs):
+        x = normalize(norm, obs, self.config.normalize_obs)
+        mean, log_std = self.actor.apply(params["actor"], x)
+        return mean, log_std, self.critic.apply(params["critic"], x)
+
+    def rollout(self, ts: TrainState, env_params: EnvParams):
+        """rollout_steps steps of every environment under the current policy."""
+        c = self.config
+        batched_step = jax.vmap(self.env.step_autoreset, in_axes=(0, 0, 0, None, None))
+
+        def one(carry, _):
+            env_state, obs, key, t = carry
+            key, k_act, k_env = jax.random.split(key, 3)
+            mean, log_std, value = self.policy(ts.params, ts.obs_norm, obs)
+            action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape, jnp.float32)
+            log_prob = gaussian_log_prob(mean, log_std, action)
+            t = t + 1
+            obs_next, env_state, reward, terminated, truncated, info = batched_step(
+                jax.random.split(k_env, c.num_envs), env_state, action, env_params, self.env.refresh_due(t))
+            reward = reward.astype(jnp.float32) * c.reward_scale
+            # Time-limit truncation: bootstrap from the value of the observation the episode ended on.
+            _, _, v_final = self.policy(ts.params, ts.obs_norm, info["final_observation"])
+            reward = reward + c.gamma * v_final * truncated
+            done = terminated | truncated
+            tr = Transition(obs, action, log_prob, value, reward, done,
+                            info["evasion_distance_m"].astype(jnp.float32),
+                            info["residual_velocity_mps"].astype(jnp.float32), info["escaped"])
+            return (env_state, obs_next, key, t), tr
+
+        (env_state, obs, key, t), traj = jax.lax.scan(one, (ts.env_state, ts.obs, ts.key, ts.t), None, c.rollout_steps)
+        return ts._replace(env_state=env_state, obs=obs, key=key, t=t), traj
+
+    def advantages(self, traj: Transition, last_value):
+        """Generalised advantage estimation (GAE) over the rollout, episodes cut at `done`."""
+        c = self.config
+
+        def back(carry, tr):
+            gae, next_value = carry
+            nonterminal = 1.0 - tr.done.astype(jnp.float32)
+            delta = tr.reward + c.gamma * next_value * nonterminal - tr.value
+            gae = delta + c.gamma * c.gae_lambda * nonterminal * gae
+            return (gae, tr.value), gae
+
+        _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), traj, reverse=True)
+        return adv, adv + traj.value
+
+    def loss(self, params, norm, batch: Transition, adv, targets):
+        c = self.config
+        mean, log_std, value = self.policy(params, norm, batch.obs)
+        log_prob = gaussian_log_prob(mean, log_std, batch.action)
+        ratio = jnp.exp(log_prob - batch.log_prob)
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - c.clip_eps, 1.0 + c.clip_eps) * adv)
+        policy_loss = -surrogate.mean()
+        value_loss = 0.5 * jnp.mean((value - targets) ** 2)
+        entropy = gaussian_entropy(log_std)
+        total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
+        return total, (policy_loss, value_loss, entropy)
+
+    def update(self, ts: TrainState, traj: Transition, schedule: Schedule):
+        """Epochs of minibatch gradient steps on one rollout."""
+        c = self.config
+        _, _, last_value = self.policy(ts.params, ts.obs_norm, ts.obs)
+        adv, targets = self.advantages(traj, last_value)
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((c.batch_size,) + x.shape[2:]), (traj, adv, targets))
+        opt = self.optimizer(schedule)
+        grad_fn = jax.value_and_grad(self.loss, has_aux=True)
+
+        def epoch(carry, _):
+            params, opt_state, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, c.batch_size).reshape(c.minibatches, -1)
+
+            def minibatch(carry, idx):
+                params, opt_state = carry
+                b, a, tg = jax.tree_util.tree_map(lambda x: x[idx], flat)
+                (loss, aux), grads = grad_fn(params, ts.obs_norm, b, a, tg)
+                updates, opt_state = opt.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), (loss,) + aux
+
+            (params, opt_state), losses = jax.lax.scan(minibatch, (params, opt_state), perm)
+            return (params, opt_state, key), losses
+
+        (params, opt_state, key), losses = jax.lax.scan(epoch, (ts.params, ts.opt_state, ts.key), None, c.epochs)
+        norm = update_norm(ts.obs_norm, flat[0].obs) if c.normalize_obs else ts.obs_norm
+        ts = ts._replace(params=params, opt_state=opt_state, key=key, obs_norm=norm, update=ts.update + 1)
+        return ts, jax.tree_util.tree_map(lambda x: x.mean(), losses)
+
+    def train_chunk(self, ts: TrainState, env_params: EnvParams, schedule: Schedule, n_updates: int):
+        """n_updates rollouts and updates. Returns the new state and, per update, the rollout's
+        done flags and episode outcomes (for per-episode metrics) and the mean losses."""
+
+        def one(ts, _):
+            ts, traj = self.rollout(ts, env_params)
+            ts, losses = self.update(ts, traj, schedule)
+            metrics = {"done": traj.done, "evasion_distance_m": traj.evasion_distance_m,
+                       "residual_velocity_mps": traj.residual_velocity_mps, "escaped": traj.escaped,
+                       "loss": losses[0], "policy_loss": losses[1], "value_loss": losses[2], "entropy": losses[3]}
+            return ts, metrics
+
+        return jax.lax.scan(one, ts, None, n_updates)
+
+    def act(self, params, norm: ObsNorm, obs):
+        """The deterministic action (the mean), clipped to the action range."""
+        mean, _, _ = self.policy(params, norm, obs)
+        return jnp.clip(mean, -1.0, 1.0)
