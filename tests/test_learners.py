@@ -1,0 +1,119 @@
+"""PPO: eq. 14, GAE, checkpoints (safe format, clear errors, never overwriting), bitwise resume, and
+the train / evaluate commands."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import evade  # noqa: F401
+from evade.cli import main
+from evade.engagement.scenario import build_scenario
+from evade.environment.env import EscapeEnv
+from evade.experiments.training import RunError, train_ppo
+from evade.learners import checkpoint as ckpt
+from evade.learners.networks import parse_arch
+from evade.learners.ppo import PPO, PPOConfig, Schedule, Transition, learning_rate
+
+TINY = PPOConfig(arch=(16, 16), total_steps=4 * 8 * 16, num_envs=8, rollout_steps=16, minibatches=2, epochs=2)
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return build_scenario()
+
+
+def test_learning_rate_is_eq_14():
+    s = Schedule(jnp.float32(1e-3), jnp.float32(2.0))
+    assert float(learning_rate(s, 0, 3_500_000)) == pytest.approx(1e-3)
+    assert float(learning_rate(s, 1_750_000, 3_500_000)) == pytest.approx(1e-3 * 0.5**2)
+    s3 = Schedule(jnp.float32(1e-4), jnp.float32(3.0))
+    assert float(learning_rate(s3, 2_625_000, 3_500_000)) == pytest.approx(1e-4 * 0.25**3)
+    assert float(learning_rate(s3, 3_500_000, 3_500_000)) == 0.0
+
+
+def test_gae_matches_hand_computation():
+    cfg = PPOConfig(arch=(4,), total_steps=64, num_envs=1, rollout_steps=3, minibatches=1, gamma=0.9, gae_lambda=0.8)
+    ppo = PPO(cfg, EscapeEnv())
+    z = jnp.zeros((3, 1))
+    traj = Transition(obs=jnp.zeros((3, 1, 8)), action=jnp.zeros((3, 1, 2)), log_prob=z,
+                      value=jnp.array([[1.0], [2.0], [3.0]]), reward=jnp.array([[1.0], [0.0], [2.0]]),
+                      done=jnp.array([[False], [True], [False]]), evasion_distance_m=z, residual_velocity_mps=z,
+                      escaped=z.astype(bool))
+    adv, targets = ppo.advantages(traj, jnp.array([4.0]))
+    # step 2: delta = 2 + 0.9*4 - 3 = 2.6; step 1 ends an episode: delta = 0 - 2 = -2;
+    # step 0: delta = 1 + 0.9*2 - 1 = 1.8, gae = 1.8 + 0.72*(-2) = 0.36
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], [0.36, -2.0, 2.6], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(targets)[:, 0], [1.36, 0.0, 5.6], rtol=1e-6)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="ppo.minibatches = 3 must divide"):
+        PPOConfig(num_envs=8, rollout_steps=16, minibatches=3)
+    with pytest.raises(ValueError, match="ppo.gamma"):
+        PPOConfig(gamma=1.5)
+    with pytest.raises(ValueError, match="comma-separated"):
+        parse_arch("256x3")
+
+
+def _leaves(ts):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves((ts.params, ts.opt_state, ts.obs_norm))]
+
+
+def test_resume_is_bitwise_the_straight_run(tmp_path, scenario):
+    straight = train_ppo(tmp_path / "a", scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=2, progress=False)
+    train_ppo(tmp_path / "b", scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=2, progress=False,
+              stop_after_updates=2)
+    resumed = train_ppo(tmp_path / "b", scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=2, progress=False,
+                        resume=True)
+    assert straight["updates"] == resumed["updates"] == 4
+    for x, y in zip(_leaves(straight["state"]), _leaves(resumed["state"])):
+        np.testing.assert_array_equal(x, y)
+    assert (tmp_path / "a" / "episodes.csv").read_text() == (tmp_path / "b" / "episodes.csv").read_text()
+    # A different seed trains something else: the equality above is not vacuous.
+    other = train_ppo(tmp_path / "c", scenario, TINY, 1e-3, 2.0, seed=4, checkpoint_every=2, progress=False)
+    assert any(not np.array_equal(x, y) for x, y in zip(_leaves(straight["state"]), _leaves(other["state"])))
+
+
+def test_bad_checkpoints_give_clear_errors_and_keep_good_files(tmp_path, scenario):
+    run = tmp_path / "run"
+    train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=0, checkpoint_every=4, progress=False)
+    good = (run / ckpt.FILENAME).read_bytes()
+    with pytest.raises(RunError, match="already holds a run"):
+        train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=0, progress=False)
+    with pytest.raises(ckpt.CheckpointError, match="different settings"):
+        train_ppo(run, scenario, TINY, 1e-4, 2.0, seed=0, progress=False, resume=True)
+    wider = PPOConfig(arch=(32, 32), total_steps=TINY.total_steps, num_envs=8, rollout_steps=16, minibatches=2, epochs=2)
+    with pytest.raises(ckpt.CheckpointError, match="different structure|shape"):
+        train_ppo(run, scenario, wider, 1e-3, 2.0, seed=0, progress=False, resume=True)
+    assert (run / ckpt.FILENAME).read_bytes() == good
+    broken = tmp_path / "broken.msgpack"
+    broken.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ckpt.CheckpointError, match="corrupt or truncated"):
+        ckpt.read_meta(broken)
+    not_ours = tmp_path / "other.msgpack"
+    not_ours.write_bytes(b"\x81\xa1a\x01")  # a valid msgpack map, not a checkpoint
+    with pytest.raises(ckpt.CheckpointError, match="is not an evade-checkpoint-v1 file"):
+        ckpt.read_meta(not_ours)
+
+
+def test_evaluate_prints_the_simulate_keys(tmp_path, scenario, capsys):
+    run = tmp_path / "run"
+    train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=0, checkpoint_every=4, progress=False)
+    assert main(["evaluate", "--agent", str(run / ckpt.FILENAME), "--json", "--plot", str(tmp_path / "fig")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["evasion_distance_m", "cpa_distance_m", "residual_velocity_mps", "cpa_residual_velocity_mps",
+                         "time_s", "steps", "escaped", "crashed", "truncated", "pursuer_speed_mps"]
+    assert out["time_s"] == pytest.approx((out["steps"] - 1) * 0.01)
+    assert (tmp_path / "fig" / "agent_commands.png").exists()
+    assert main(["evaluate", "--agent", str(tmp_path / "nothing")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_train_cli_rejects_bad_flags(tmp_path, capsys):
+    assert main(["train", "ppo", "--out", str(tmp_path / "r"), "--arch", "0,4"]) == 2
+    assert "between 1 and 4096" in capsys.readouterr().err
+    assert main(["train", "ppo", "--out", str(tmp_path / "r"), "--lr0", "-1"]) == 2
+    assert "--lr0" in capsys.readouterr().err
