@@ -115,6 +115,16 @@ def los_angle_rad(params: EnvParams, state: EngagementState):
     return jnp.sqrt(los.eps_rad**2 + los.eta_rad**2)
 
 
+def los_angle_rate_radps(params: EnvParams, state: EngagementState):
+    """R_pe of eq. 13: d/dt sqrt(eps^2 + eta^2) = (eps eps_dot + eta eta_dot) / sqrt(eps^2 + eta^2),
+    from the analytic LOS rates. A difference of theta across a step would not do: when the EFV passes
+    the PFV, eta = atan2(-Dz, Dx) turns by ~pi within one step, and (theta_t - theta_{t-1})/dt paid
+    ~+290 for that one step (measured on the no-manoeuvre episode), rewarding captures for passing."""
+    los = line_of_sight(params.engagement, state)
+    theta = jnp.sqrt(los.eps_rad**2 + los.eta_rad**2)
+    return (los.eps_rad * los.eps_dot_radps + los.eta_rad * los.eta_dot_radps) / jnp.maximum(theta, 1e-12)
+
+
 INFO_KEYS = sim.Outcome._fields
 """The outcome keys of `info`, the same as `evade simulate --json`."""
 
@@ -201,7 +211,7 @@ class EscapeEnv:
         prospective, phi = jax.lax.cond(refresh, fly, lambda: (state.prospective, state.potential))
         r_f = jnp.where(end.ended, final_reward(rp, o), 0.0)
         theta = los_angle_rad(params, nxt)
-        r_pe = (theta - state.los_angle_rad) / ep.dt_s
+        r_pe = los_angle_rate_radps(params, nxt)
         phi_next = jnp.where(end.ended, 0.0, phi)
         r_pv = jnp.select(
             [rp.pv_mode == PV_POTENTIAL, rp.pv_mode == PV_PROSPECTIVE],

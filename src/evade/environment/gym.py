@@ -162,6 +162,10 @@ class EscapeVectorEnv(_Base, VectorEnv):
         infos = {k: np.asarray(v) for k, v in info.items() if k != "final_observation"}
         done = terminated | truncated
         if done.any():
+            # Same-step auto-reset: the ended episodes' last observation and outcome. The top-level
+            # infos are this step's (for an ended environment, also its final outcome).
             infos["final_obs"] = np.asarray(info["final_observation"])
             infos["_final_obs"] = done
+            infos["final_info"] = {k: v for k, v in infos.items() if not k.startswith(("final_", "_final"))}
+            infos["_final_info"] = done
         return np.asarray(obs), np.asarray(reward), terminated, truncated, infos

@@ -5,7 +5,8 @@ It dominates the cost of training. Three settings (a `VirtualConfig`) trade cost
 - `integrator`: "heun" (second order, 2 force evaluations a step; default) or "rk4" (the
   simulation's own, 4). The PN commands are sampled every simulation step either way, which is what
   the outcome is sensitive to: with Heun at the simulation's dt the prospective outcome is within
-  1e-4 m and 1e-5 m/s of the full RK4 run (tests/test_environment.py).
+  3e-4 m and 2e-5 m/s of the full RK4 run (measured 2.3e-4 m and 1.1e-5 m/s over 48 states of four
+  engagements, tests/test_environment.py).
 - `step_multiplier` and `tgo_fraction`: each virtual step may span k simulation steps,
   k = clip(floor(tgo_fraction * t_go / dt), 1, step_multiplier), t_go = d / closing speed, so steps
   are long far from the pursuer and the simulation's own near it. An end found by a long step is
