@@ -4,6 +4,7 @@ policy (the mean action) through one engagement, recorded like `simulate.fly`.""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -46,35 +47,35 @@ def load_agent(path: str | Path) -> Agent:
     return Agent(learner, ts.params, ts.obs_norm, scenario, meta, path)
 
 
+@partial(jax.jit, static_argnums=(0, 4))
+def _fly(learner: PPO, env_params, params, norm, n_steps: int):
+    """The deterministic policy through one engagement, frozen after its end; compiled once per
+    learner configuration."""
+    env = learner.env
+    obs, state = env.reset(jax.random.PRNGKey(0), env_params)
+    key = jax.random.PRNGKey(0)
+    _, _, _, _, _, info0 = env.step(key, state, jnp.zeros(2), env_params, False)
+    info0 = {k: jnp.zeros_like(info0[k]) for k in Outcome._fields}
+
+    def one(carry, _):
+        obs, state, info_last = carry
+        obs2, state2, _, _, _, info = env.step(key, state, learner.act(params, norm, obs), env_params, False)
+        keep = state.done
+        state2 = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), state, state2)
+        obs2 = jnp.where(keep, obs, obs2)
+        info_out = {k: jnp.where(keep, info_last[k], info[k]) for k in info_last}
+        return (obs2, state2, info_out), state2.engagement
+
+    (_, _, info), states = jax.lax.scan(one, (obs, state, info0), None, n_steps)
+    return state.engagement, states, info
+
+
 def fly_agent(agent: Agent) -> Trajectory:
-    """One engagement under the deterministic policy, without the virtual engagement (no reward is
-    needed), recorded from t_0 to its end."""
-    env = agent.learner.env
+    """One engagement under the deterministic policy (the mean action), without the virtual
+    engagement (no reward is needed), recorded from t_0 to its end."""
     scenario = agent.scenario
-    env_params = env.default_params(scenario)
-    n = scenario.config.max_steps
-
-    @jax.jit
-    def run(params, norm):
-        obs, state = env.reset(jax.random.PRNGKey(0), env_params)
-
-        def one(carry, _):
-            obs, state, info_last = carry
-            action = agent.learner.act(params, norm, obs)
-            obs2, state2, _, terminated, truncated, info = env.step(jax.random.PRNGKey(0), state, action, env_params,
-                                                                    False)
-            keep = state.done
-            state2 = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), state, state2)
-            obs2 = jnp.where(keep, obs, obs2)
-            info_out = {k: jnp.where(keep, info_last[k], info[k]) for k in info_last}
-            return (obs2, state2, info_out), state2.engagement
-
-        _, _, _, _, _, info0 = env.step(jax.random.PRNGKey(0), state, jnp.zeros(2), env_params, False)
-        info0 = {k: jnp.zeros_like(v) for k, v in info0.items() if not k.startswith(("prospective", "reward"))}
-        (_, _, info), states = jax.lax.scan(one, (obs, state, info0), None, n)
-        return state.engagement, states, info
-
-    initial, states, info = run(agent.params, agent.obs_norm)
+    env_params = agent.learner.env.default_params(scenario)
+    initial, states, info = _fly(agent.learner, env_params, agent.params, agent.obs_norm, scenario.config.max_steps)
     result = outcome_dict(Outcome(**{k: info[k] for k in Outcome._fields}))
     last = int(round(result["time_s"] / scenario.config.simulation.dt_s))
     states = jax.tree_util.tree_map(

@@ -152,6 +152,12 @@ class PPO:
         self.actor = GaussianActor(config.arch, init_log_std=config.init_log_std)
         self.critic = Critic(config.arch)
 
+    def __hash__(self):
+        return hash((self.config, self.env))
+
+    def __eq__(self, other):
+        return isinstance(other, PPO) and (other.config, other.env) == (self.config, self.env)
+
     def optimizer(self, schedule: Schedule):
         c = self.config
         grads_per_update = c.epochs * c.minibatches
