@@ -23,7 +23,6 @@ from evade.environment.env import (
     INFO_KEYS,
     EscapeEnv,
     final_reward,
-    los_angle_rad,
     reward_params,
 )
 from evade.environment.virtual import FULL_RESOLUTION, VirtualConfig

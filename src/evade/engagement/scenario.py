@@ -35,7 +35,8 @@ RESIDUAL_TOLERANCE = 1e-9
 """Largest accepted calibration residual (each equation in its own SI unit: m/s^2, m/s^2, m/s^2,
 m/s^2, rad/s, rad)."""
 
-UNKNOWNS = ("theta_launch_rad", "efv_area_m2", "pfv_thrust_n", "pfv_area_m2", "eps0_rad", "heading_offset_rad")
+# The unknowns x, in order: the EFV's velocity elevation in launch axes (rad), S_E (m^2), T_P (N),
+# S_P (m^2), the LOS elevation eps0 (rad) and the EFV's heading offset (rad).
 
 
 class CalibrationError(RuntimeError):

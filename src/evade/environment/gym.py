@@ -8,7 +8,6 @@ actions raise ValueError.
 
 from __future__ import annotations
 
-from functools import partial
 
 import gymnasium
 import jax
@@ -19,7 +18,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from evade.engagement.config import ScenarioConfig
 from evade.engagement.scenario import Scenario, build_scenario
-from evade.environment.env import ACTION_SIZE, INFO_KEYS, OBS_SIZE, EscapeEnv, RewardParams
+from evade.environment.env import ACTION_SIZE, OBS_SIZE, EscapeEnv, RewardParams
 from evade.environment.randomize import RandomizationParams
 from evade.environment.virtual import VirtualConfig
 

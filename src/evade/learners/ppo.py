@@ -8,8 +8,7 @@ batch together. The inner steps (rollout, advantages, loss, update) are top-leve
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-from functools import partial
+from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
 import jax
