@@ -325,7 +325,8 @@ def test_r_pe_is_the_rate_of_the_los_angle(hold_episode, pull_episode, params, s
             assert (th - th_prev) / DT == pytest.approx(0.5 * (rate(los_prev, th_prev) + r_pe), rel=1e-3, abs=1e-6)
     # At the pass the difference quotient jumps (the reason R_pe uses the analytic rate): the last
     # step's (theta_n - theta_{n-1})/dt of the no-manoeuvre episode is ~+290 rad/s, R_pe stays small.
-    theta = np.asarray(hold_episode.rec["state"].los_angle_rad)
+    states = hold_episode.rec["state"].engagement
+    theta = np.array([_theta(axes, take(states, j))[0] for j in range(hold_episode.n)])
     jump = np.diff(theta) / DT
     i = int(np.argmax(np.abs(jump)))
     assert abs(jump[i]) > 100.0

@@ -164,8 +164,9 @@ def broadcast(tree, n: int):
 def run_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
     """Fly a batch of engagements. `initial` and `schedule` carry a leading batch axis on every leaf
     (see `broadcast`); `params` either does too, so the batch differs in parameters, or is one
-    unbatched EngagementParams shared by all, which runs about 2.5x faster (its constants stay
-    scalars instead of per-engagement arrays)."""
+    unbatched EngagementParams shared by all (its constants stay scalars). On one device the shared
+    form ran 2.5x faster in an ad-hoc comparison; spread over two devices the two forms are within
+    10% of each other (benchmarks/bench_sim.py records both)."""
     params_axis = None if jnp.ndim(params.dt_s) == 0 else 0
     return jax.vmap(run, in_axes=(params_axis, 0, 0))(params, initial, schedule)
 

@@ -89,7 +89,6 @@ class EnvState(NamedTuple):
     engagement: EngagementState
     prospective: sim.Outcome  # the latest virtual engagement's outcome
     potential: jnp.ndarray  # Phi: R_f of that outcome; 0 once the episode has ended
-    los_angle_rad: jnp.ndarray  # sqrt(eps^2 + eta^2) at this state
     done: jnp.ndarray  # the episode has ended (terminated or truncated)
 
 
@@ -108,11 +107,6 @@ def final_reward(rp: RewardParams, o: sim.Outcome) -> jnp.ndarray:
     k_v = jnp.where(o.evasion_distance_m > 30.0, rp.speed_gain, 0.0)
     k_d = jnp.clip(o.evasion_distance_m / 30.0, 0.0, 1.0)
     return jnp.where(o.crashed, 0.0, k_v * o.residual_velocity_mps + k_d * rp.distance_gain_m)
-
-
-def los_angle_rad(params: EnvParams, state: EngagementState):
-    los = line_of_sight(params.engagement, state)
-    return jnp.sqrt(los.eps_rad**2 + los.eta_rad**2)
 
 
 def los_angle_rate_radps(params: EnvParams, state: EngagementState):
@@ -180,8 +174,7 @@ class EscapeEnv:
         first refresh; a constant potential at the start shifts the return by a constant and leaves
         the optimal policy unchanged."""
         eng = randomize.initial_state(key, params.engagement, params.initial, params.randomization)
-        state = EnvState(eng, params.initial_prospective, params.initial_potential,
-                         los_angle_rad(params, eng), jnp.zeros((), bool))
+        state = EnvState(eng, params.initial_prospective, params.initial_potential, jnp.zeros((), bool))
         return observation(params, eng), state
 
     def step(self, key, state: EnvState, action, params: EnvParams, refresh=True):
@@ -210,7 +203,6 @@ class EscapeEnv:
 
         prospective, phi = jax.lax.cond(refresh, fly, lambda: (state.prospective, state.potential))
         r_f = jnp.where(end.ended, final_reward(rp, o), 0.0)
-        theta = los_angle_rad(params, nxt)
         r_pe = los_angle_rate_radps(params, nxt)
         phi_next = jnp.where(end.ended, 0.0, phi)
         r_pv = jnp.select(
@@ -220,7 +212,7 @@ class EscapeEnv:
         )
         reward = rp.final_weight * r_f + rp.pe_weight * r_pe + rp.pv_weight * r_pv
         done = end.ended | end.truncated
-        new_state = EnvState(nxt, prospective, phi_next, theta, done)
+        new_state = EnvState(nxt, prospective, phi_next, done)
         info = dict(o._asdict())
         info.update({f"prospective_{k}": v for k, v in prospective._asdict().items()})
         info.update(reward_final=r_f, reward_pe=r_pe, reward_pv=r_pv)

@@ -1,8 +1,8 @@
 """3-vector algebra written out component by component.
 
-Under `vmap` a (3,) vector becomes a (B, 3) array; jnp.dot, jnp.cross and jnp.linalg.norm then lower
-to reductions and gathers that split XLA's fusions. Written out, a whole force evaluation fuses into a
-few loops over the batch: measured 2-4x faster batched on CPU (benchmarks/bench_sim.py).
+Written out so that the same code reads the same for a (3,) vector and, under `vmap`, a (B, 3) batch
+(no reductions over the component axis). It is not a speed-up: an ad-hoc comparison on this 2-core
+machine found the batched simulation no faster than with jnp.dot / jnp.cross / jnp.linalg.norm.
 """
 
 import jax.numpy as jnp
