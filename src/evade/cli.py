@@ -78,12 +78,10 @@ def cmd_train_ppo(args) -> int:
     from evade.experiments.training import RunError, train_ppo
     from evade.learners.checkpoint import CheckpointError
     from evade.learners.networks import parse_arch
-    from evade.learners.ppo import PPOConfig
 
     try:
         arch = parse_arch(args.arch)
-        config = PPOConfig(arch=arch, total_steps=args.steps, num_envs=args.num_envs,
-                           rollout_steps=args.rollout_steps)
+        config = _ppo_config(args, arch)
         if not args.lr0 > 0:
             raise ValueError(f"--lr0 {args.lr0} must be positive")
         if not args.k >= 0:
@@ -122,6 +120,43 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _ppo_config(args, arch):
+    from evade.learners.ppo import PPOConfig
+
+    return PPOConfig(arch=arch, total_steps=args.steps, num_envs=args.num_envs, rollout_steps=args.rollout_steps)
+
+
+def cmd_sweep_ppo(args) -> int:
+    from evade.experiments.sweep import SweepError, paper_grid, sweep_ppo
+    from evade.learners.checkpoint import CheckpointError
+
+    try:
+        if args.grid != "paper":
+            raise ValueError(f"--grid {args.grid!r}: only 'paper' (Table 5's 24 configurations) is defined")
+        grid = paper_grid()
+        if args.only:
+            wanted = {int(i) for i in args.only.split(",")}
+            unknown = wanted - {c.index for c in grid}
+            if unknown:
+                raise ValueError(f"--only: no configuration {sorted(unknown)} in the paper grid (1-24)")
+            grid = [c for c in grid if c.index in wanted]
+        config = _ppo_config(args, grid[0].arch)
+        if args.seeds < 1:
+            raise ValueError(f"--seeds {args.seeds} must be >= 1")
+        if args.checkpoint_every < 1:
+            raise ValueError(f"--checkpoint-every {args.checkpoint_every} must be >= 1")
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    scenario = _load_scenario(args.scenario)
+    _log(f"evade sweep ppo: {len(grid)} configurations x {args.seeds} seed(s) x {config.total_steps:,} steps -> {args.out}")
+    try:
+        sweep_ppo(Path(args.out), scenario, config, grid, seeds=args.seeds, checkpoint_every=args.checkpoint_every,
+                  log=_log)
+    except (SweepError, CheckpointError) as err:
+        raise UsageError(str(err)) from err
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="evade", description="Learned evasion guidance for an escape flight vehicle (Hu et al. 2024)."
@@ -151,6 +186,20 @@ def build_parser() -> argparse.ArgumentParser:
     ppo.add_argument("--out", required=True, metavar="DIR", help="run directory")
     ppo.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     ppo.set_defaults(func=cmd_train_ppo)
+
+    sweep = sub.add_parser("sweep", help="train a grid of configurations")
+    sweep_sub = sweep.add_subparsers(dest="algo", required=True)
+    sp = sweep_sub.add_parser("ppo", help="PPO over Table 5's 24 configurations, batched per architecture")
+    sp.add_argument("--grid", default="paper", help="the configurations: 'paper' (Table 5)")
+    sp.add_argument("--only", metavar="I,J,...", help="only these Table 5 indices (1-24)")
+    sp.add_argument("--steps", type=int, default=3_500_000, help="environment steps per run (default 3.5M)")
+    sp.add_argument("--seeds", type=int, default=1, help="seeds per configuration (the paper: 1)")
+    sp.add_argument("--num-envs", type=int, default=64, help="parallel environments per run")
+    sp.add_argument("--rollout-steps", type=int, default=64, help="steps per environment per update")
+    sp.add_argument("--checkpoint-every", type=int, default=10, metavar="N", help="updates between checkpoints")
+    sp.add_argument("--scenario", metavar="FILE.toml", help="scenario config (default: the scenario page's)")
+    sp.add_argument("--out", required=True, metavar="DIR", help="sweep directory (rerun to resume)")
+    sp.set_defaults(func=cmd_sweep_ppo)
 
     ev = sub.add_parser("evaluate", help="fly a trained agent deterministically through one engagement")
     ev.add_argument("--agent", required=True, metavar="PATH", help="a run's --out directory or its checkpoint file")

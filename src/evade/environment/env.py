@@ -37,9 +37,13 @@ ACTION_SIZE = 2
 PV_POTENTIAL, PV_PROSPECTIVE, PV_NONE = 0, 1, 2
 PV_MODES = {"potential": PV_POTENTIAL, "prospective": PV_PROSPECTIVE, "none": PV_NONE}
 """How R_pv is formed from the virtual engagement's outcome:
-- potential (default): R_pv(t) = Phi(t) - Phi(t-1), Phi = R_f of the prospective outcome, and
-  Phi = 0 once the episode has ended: potential-based shaping, whose sum telescopes to -Phi(t0), so
-  per-step errors cannot pile up and the optimal policy is unchanged;
+- potential (default): R_pv(t) = gamma Phi(t) - Phi(t-1), Phi = R_f of the prospective outcome, and
+  Phi = 0 once the episode has ended: potential-based shaping (Ng et al. 1999), whose discounted sum
+  telescopes to -Phi(t0), so per-step errors cannot pile up and the optimal policy is unchanged.
+  gamma must be the learner's discount (`RewardParams.discount`; PPO.training_params sets it): with gamma = 1
+  under a discounting learner, a policy that makes Phi optimistic early and lets it fall late is paid
+  for it (measured: PPO learned to crash-dive, the virtual engagement's fixed-command flight passing
+  the PFV before the ground while the real dive ends in it);
 - prospective: R_pv(t) = Phi(t) / n_ref, the prospective final reward itself every step, scaled by the
   reference episode length (the paper's literal reading; its sum grows with the episode's length);
 - none: no R_pv (R_f and R_pe only)."""
@@ -55,17 +59,22 @@ class RewardParams(NamedTuple):
     speed_gain: jnp.ndarray  # K_v when escaped (10)
     distance_gain_m: jnp.ndarray  # the 30.0 of eq. 10 (K_d times this)
     prospective_steps: jnp.ndarray  # n_ref of the "prospective" mode
+    discount: jnp.ndarray  # gamma of the "potential" mode: the learner's discount
 
 
 def reward_params(
     final_weight: float = 1.0, pe_weight: float = 1.0, pv_weight: float = 1.0, pv_mode: str = "potential",
     speed_gain: float = 10.0, distance_gain_m: float = 30.0, prospective_steps: float = 1200.0,
+    discount: float = 1.0,
 ) -> RewardParams:
     if pv_mode not in PV_MODES:
         raise ValueError(f"pv_mode = {pv_mode!r}; allowed: {', '.join(PV_MODES)}")
+    if not 0.0 < discount <= 1.0:
+        raise ValueError(f"discount = {discount!r} must be in (0, 1]")
     f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
     return RewardParams(f(final_weight), f(pe_weight), f(pv_weight), jnp.asarray(PV_MODES[pv_mode], jnp.int32),
-                        f(speed_gain), f(distance_gain_m), f(prospective_steps))
+                        f(speed_gain), f(distance_gain_m), f(prospective_steps), f(discount))
+
 
 
 class ObsScale(NamedTuple):
@@ -182,7 +191,8 @@ class EscapeEnv:
         `step_autoreset`).
 
         `refresh` re-flies the virtual engagement from the new state (a scalar shared by a batch keeps
-        it a real branch under vmap: see `refresh_due`). `info` carries every key of
+        it a real branch under vmap: see `refresh_due`; the Python constant False leaves it out of the
+        compiled step). `info` carries every key of
         `evade simulate --json` (the outcome so far; final when the episode ends), the prospective
         outcome as prospective_*, and the reward terms."""
         del key  # the dynamics are deterministic; the key is part of the gymnax signature
@@ -201,13 +211,16 @@ class EscapeEnv:
             p = prospective_outcome(ep, self.virtual, nxt)
             return p, final_reward(rp, p)
 
-        prospective, phi = jax.lax.cond(refresh, fly, lambda: (state.prospective, state.potential))
+        if refresh is False:  # statically off: the virtual engagement is not even compiled
+            prospective, phi = state.prospective, state.potential
+        else:
+            prospective, phi = jax.lax.cond(refresh, fly, lambda: (state.prospective, state.potential))
         r_f = jnp.where(end.ended, final_reward(rp, o), 0.0)
         r_pe = los_angle_rate_radps(params, nxt)
         phi_next = jnp.where(end.ended, 0.0, phi)
         r_pv = jnp.select(
             [rp.pv_mode == PV_POTENTIAL, rp.pv_mode == PV_PROSPECTIVE],
-            [phi_next - state.potential, phi / rp.prospective_steps],
+            [rp.discount * phi_next - state.potential, phi / rp.prospective_steps],
             0.0,
         )
         reward = rp.final_weight * r_f + rp.pe_weight * r_pe + rp.pv_weight * r_pv

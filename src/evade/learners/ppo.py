@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from evade.environment.env import EnvParams, EnvState, EscapeEnv
+from evade.environment.env import PV_MODES, EnvParams, EnvState, EscapeEnv, reward_params
 from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob
 
 
@@ -39,7 +39,10 @@ class PPOConfig:
     gamma: float = 0.999
     """Discount. Episodes are ~1200 steps and the reward that matters (R_f) comes at the end: with
     0.99 it would be discounted by 1e-5 at the start; 0.999 keeps 0.3."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = 1.0
+    """GAE lambda. 1 (Monte Carlo returns): the reward that matters comes at the end of a ~1200-step
+    episode, and with 0.95 the advantages lean on a critic that cannot yet tell an escape from a
+    capture (measured: 0.95 stayed captured, docs/training.md)."""
     clip_eps: float = 0.2
     vf_coef: float = 0.5
     ent_coef: float = 0.0
@@ -49,8 +52,23 @@ class PPOConfig:
     """Running mean/std normalisation of observations (stored in checkpoints)."""
     reward_scale: float = 0.01
     """Rewards are multiplied by this before learning: R_f is ~500-700, the per-step terms ~0.1-1."""
-    init_log_std: float = -0.5
-    """Initial log-std of the Gaussian policy (std 0.61 of the full rate)."""
+    init_log_std: float = 0.0
+    """Initial log-std of the Gaussian policy (std 1: the full rate). Escaping needs hundreds of
+    steps of sustained pull; with std 0.61 no variant we measured left the captured plateau within
+    0.8M steps, with std 1 the first did (docs/training.md)."""
+    final_weight: float = 1.0
+    """Weight of R_f (eq. 10) in the training reward."""
+    pe_weight: float = 0.01
+    """Weight of R_pe (eq. 13, rad/s). 0.01 = dt makes its sum the change of the LOS angle in rad;
+    at weight 1 its sum (~100x the angle's swing at the pass) outweighs R_f on the captured
+    plateau and PPO learned to dive (measured, docs/training.md)."""
+    pv_weight: float = 0.0
+    """Weight of R_pv (eq. 12, the virtual engagement). 0 by default: measured with the potential
+    form, PPO learned the crash dive (the held-command virtual flight escapes before the ground
+    while the real dive ends in it) or stayed captured; 0 also skips the virtual engagement, the
+    dominant cost of a step. Set it (and pv_mode) to train with the paper's full reward."""
+    pv_mode: str = "potential"
+    """How R_pv is formed when pv_weight > 0 (see evade.environment.env.PV_MODES)."""
 
     def __post_init__(self):
         for name in ("total_steps", "num_envs", "rollout_steps", "epochs", "minibatches"):
@@ -62,6 +80,11 @@ class PPOConfig:
                              f"= {self.num_envs * self.rollout_steps}")
         if self.total_steps < self.batch_size:
             raise ValueError(f"ppo.total_steps = {self.total_steps} is less than one batch ({self.batch_size})")
+        if self.pv_mode not in PV_MODES:
+            raise ValueError(f"ppo.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
+        for name in ("final_weight", "pe_weight", "pv_weight"):
+            if not isinstance(getattr(self, name), (int, float)):
+                raise ValueError(f"ppo.{name} = {getattr(self, name)!r} must be a number")
         for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0), ("clip_eps", 0.0, 1.0)):
             v = getattr(self, name)
             if not lo < v <= hi:
@@ -166,6 +189,16 @@ class PPO:
 
         return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(lr, eps=1e-5))
 
+    def training_params(self, env_params: EnvParams) -> EnvParams:
+        """The environment's parameters with this config's reward weights, and the shaping discount
+        set to gamma (potential-based shaping must use the learner's discount)."""
+        c = self.config
+        base = env_params.reward
+        rp = reward_params(c.final_weight, c.pe_weight, c.pv_weight, c.pv_mode, discount=c.gamma)
+        rp = rp._replace(speed_gain=base.speed_gain, distance_gain_m=base.distance_gain_m,
+                         prospective_steps=base.prospective_steps)
+        return env_params._replace(reward=rp)
+
     def init(self, key, env_params: EnvParams, schedule: Schedule) -> TrainState:
         c = self.config
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
@@ -185,6 +218,7 @@ class PPO:
     def rollout(self, ts: TrainState, env_params: EnvParams):
         """rollout_steps steps of every environment under the current policy."""
         c = self.config
+        env_params = self.training_params(env_params)
         batched_step = jax.vmap(self.env.step_autoreset, in_axes=(0, 0, 0, None, None))
 
         def one(carry, _):
@@ -195,7 +229,8 @@ class PPO:
             log_prob = gaussian_log_prob(mean, log_std, action)
             t = t + 1
             obs_next, env_state, reward, terminated, truncated, info = batched_step(
-                jax.random.split(k_env, c.num_envs), env_state, action, env_params, self.env.refresh_due(t))
+                jax.random.split(k_env, c.num_envs), env_state, action, env_params,
+                self.env.refresh_due(t) if c.pv_weight else False)
             reward = reward.astype(jnp.float32) * c.reward_scale
             # Time-limit truncation: bootstrap from the value of the observation the episode ended on.
             _, _, v_final = self.policy(ts.params, ts.obs_norm, info["final_observation"])

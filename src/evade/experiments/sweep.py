@@ -1,0 +1,314 @@
+"""`evade sweep ppo`: the paper's 24 PPO configurations (Tables 1, 2 and 5), batched.
+
+The members of a sweep are (configuration, seed) pairs. Those that share an architecture form a
+*group* and train in one compiled call, vmapped over (l_B, k, seed). Each group runs in its own
+worker process (`python -m evade.experiments.sweep GROUP_DIR`): the memory of one architecture is
+given back before the next, and a process that had compiled and run several architectures' vmapped
+trainings in a row was seen to hang waiting on a result (jax 0.10.2, CPU), which one process per
+group never did.
+
+Layout of `--out DIR`:
+- `sweep.json`: the request (grid, budget, seeds, PPO config); a rerun with the same request resumes,
+  a different one is refused.
+- `groups/<arch>/`: `spec.json`, the group's batched `checkpoint.msgpack` (every N updates; resume),
+  `done.json` when finished (wall time, peak memory).
+- `runs/c<index>-s<seed>/`: each member as a run of `evade train ppo` (`run.json`,
+  `checkpoint.msgpack`, `episodes.csv`), so `evade evaluate` and `evade refine` take it.
+- `members.csv`, `table5.csv`/`table5.md` (the paper's numbers beside ours, mean +- std over seeds),
+  `best/` (the best escaping agent) with `best.json`, `training_curves.png` (the paper's Fig. 9, PPO).
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from evade.experiments.paper import paper_tables
+from evade.experiments.tables import atomic_write, write_table
+
+ESCAPE_DISTANCE_M = 30.0
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """One row of the paper's Table 5."""
+
+    index: int
+    arch: tuple[int, ...]
+    lr0: float
+    k: float
+
+
+def paper_grid() -> list[Configuration]:
+    """Table 5's 24 configurations, in its order (Table 1's architectures x Table 2's schedules)."""
+    return [Configuration(int(r["index"]), tuple(int(n) for n in r["architecture"][1:-1]), float(r["lr0"]), float(r["k"]))
+            for r in paper_tables()["table5_ppo"]]
+
+
+def member_name(index: int, seed: int) -> str:
+    return f"c{index:02d}-s{seed}"
+
+
+def arch_name(arch: tuple[int, ...]) -> str:
+    return "x".join(str(n) for n in arch)
+
+
+# --------------------------------------------------------------------------------------------------
+# The worker: one group (one architecture) in one process.
+
+
+def run_group(group_dir: Path, progress: bool = True) -> dict:
+    """Train the members of `group_dir/spec.json` together, resuming from the group checkpoint."""
+    import jax
+    import jax.numpy as jnp
+
+    from evade.engagement.config import ScenarioConfig
+    from evade.engagement.scenario import build_scenario
+    from evade.environment.env import EscapeEnv
+    from evade.experiments import training
+    from evade.learners import checkpoint as ckpt
+    from evade.learners.ppo import PPO, PPOConfig, Schedule, TrainState
+
+    group_dir = Path(group_dir)
+    spec = json.loads((group_dir / "spec.json").read_text())
+    cfg = dict(spec["config"])
+    cfg["arch"] = tuple(cfg["arch"])
+    config = PPOConfig(**cfg)
+    scenario = build_scenario(ScenarioConfig.from_dict(spec["scenario"]))
+    env = EscapeEnv()
+    env_params = env.default_params(scenario)
+    learner = PPO(config, env)
+    members = spec["members"]
+    schedules = Schedule(jnp.asarray([m["lr0"] for m in members], jnp.float32),
+                         jnp.asarray([m["k"] for m in members], jnp.float32))
+    keys = jnp.stack([jax.random.PRNGKey(m["seed"]) for m in members])
+    # The members step in lockstep: the refresh clock t is shared (a real branch, not a select).
+    axes = TrainState(0, 0, 0, 0, 0, 0, 0, None)
+    init = jax.jit(jax.vmap(learner.init, in_axes=(0, None, 0), out_axes=axes))
+    chunk = jax.jit(jax.vmap(learner.train_chunk, in_axes=(axes, None, 0, None), out_axes=(axes, 0)), static_argnums=3)
+
+    template = init(keys, env_params, schedules)
+    ckpt_path = group_dir / ckpt.FILENAME
+    run_dirs = [Path(spec["runs_dir"]) / member_name(m["index"], m["seed"]) for m in members]
+    if ckpt_path.exists():
+        ts, saved = ckpt.restore(ckpt_path, template)
+        if saved.get("spec") != spec:
+            raise ckpt.CheckpointError(f"{ckpt_path} belongs to a different sweep request")
+        rows = [training._read_episodes(d / "episodes.csv", int(ts.update[0])) for d in run_dirs]
+    else:
+        ts, rows = template, [[] for _ in members]
+    for d in run_dirs:
+        d.mkdir(parents=True, exist_ok=True)
+
+    every = int(spec["checkpoint_every"])
+    total = config.num_updates
+    bar = training._Progress(total * config.batch_size * len(members), int(ts.update[0]) * config.batch_size * len(members),
+                             progress)
+    t_start = time.perf_counter()
+    while int(ts.update[0]) < total:
+        n = min(every, total - int(ts.update[0]))
+        first = int(ts.update[0])
+        t0 = time.perf_counter()
+        ts, metrics = chunk(ts, env_params, schedules, n)
+        metrics = jax.device_get(metrics)
+        for i, d in enumerate(run_dirs):
+            mine = {k: v[i] for k, v in metrics.items()}
+            rows[i] += training._episode_rows(mine, first, config.batch_size, rows[i][-1][0] if rows[i] else 0)
+            training._write_episodes(d / "episodes.csv", rows[i])
+        ckpt.save(ckpt_path, ts, {"spec": spec, "update": int(ts.update[0])})
+        latest = max((r[-1] for r in rows if r), key=lambda r: r[2], default=None)
+        bar.advance(n * config.batch_size * len(members), time.perf_counter() - t0, latest)
+    bar.close()
+
+    # Every member as a run of `evade train ppo`.
+    for i, (m, d) in enumerate(zip(members, run_dirs)):
+        mine = TrainState(*[f if name == "t" else jax.tree_util.tree_map(lambda x: x[i], f)
+                            for name, f in zip(TrainState._fields, ts)])
+        meta = training._meta(config, Schedule(jnp.float32(m["lr0"]), jnp.float32(m["k"])), m["seed"], scenario, env)
+        atomic_write(d / "run.json", json.dumps(meta, indent=1) + "\n")
+        ckpt.save(d / ckpt.FILENAME, mine, {"run": meta, "update": int(mine.update),
+                                            "env_steps": int(mine.update) * config.batch_size})
+    done = {"wall_s": round(time.perf_counter() - t_start, 1), "members": len(members),
+            "env_steps": int(ts.update[0]) * config.batch_size * len(members),
+            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    atomic_write(group_dir / "done.json", json.dumps(done, indent=1) + "\n")
+    return done
+
+
+# --------------------------------------------------------------------------------------------------
+# The sweep: groups in worker processes, then evaluation, Table 5, the best agent and the curves.
+
+
+class SweepError(ValueError):
+    """A sweep cannot run as asked (a different request in --out, or a worker failed)."""
+
+
+def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int = 1, checkpoint_every: int = 10,
+              log: Callable[[str], None] = print, progress: bool = True) -> dict:
+    """Run (or resume) the sweep into `out` and write its tables and figures. `config` is a PPOConfig
+    whose `arch` is replaced per group."""
+    out = Path(out)
+    if seeds < 1:
+        raise SweepError(f"--seeds {seeds} must be >= 1")
+    if not grid:
+        raise SweepError("the grid is empty")
+    request = {
+        "grid": [{"index": c.index, "arch": list(c.arch), "lr0": c.lr0, "k": c.k} for c in grid],
+        "seeds": seeds,
+        "config": {k: v for k, v in config.to_dict().items() if k != "arch"},
+        "scenario": scenario.config.to_dict(),
+        "checkpoint_every": checkpoint_every,
+    }
+    req_path = out / "sweep.json"
+    if req_path.exists():
+        if json.loads(req_path.read_text()) != request:
+            raise SweepError(f"{out} holds a different sweep (grid, budget, seeds or config); choose another --out")
+        log(f"resuming the sweep in {out}")
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise SweepError(f"{out} is not empty and holds no sweep; choose another --out")
+        atomic_write(req_path, json.dumps(request, indent=1) + "\n")
+
+    archs = list(dict.fromkeys(c.arch for c in grid))
+    groups = {}
+    for gi, arch in enumerate(archs, 1):
+        gdir = out / "groups" / arch_name(arch)
+        members = [{"index": c.index, "lr0": c.lr0, "k": c.k, "seed": s}
+                   for c in grid if c.arch == arch for s in range(seeds)]
+        spec = {"config": replace(config, arch=arch).to_dict(), "scenario": request["scenario"], "members": members,
+                "runs_dir": str((out / "runs").resolve()), "checkpoint_every": checkpoint_every}
+        if (gdir / "done.json").exists():
+            log(f"[group {gi}/{len(archs)}] {arch_name(arch)}: finished earlier")
+        else:
+            if not (gdir / "spec.json").exists():
+                atomic_write(gdir / "spec.json", json.dumps(spec, indent=1) + "\n")
+            log(f"[group {gi}/{len(archs)}] {arch_name(arch)}: {len(members)} members x {config.total_steps:,} steps")
+            cmd = [sys.executable, "-m", "evade.experiments.sweep", str(gdir)] + ([] if progress else ["--quiet"])
+            rc = subprocess.run(cmd).returncode
+            if rc != 0:
+                raise SweepError(f"the worker for {arch_name(arch)} failed (exit {rc}); rerun the same command to resume")
+        groups[arch_name(arch)] = json.loads((gdir / "done.json").read_text())
+        log(f"[group {gi}/{len(archs)}] done in {groups[arch_name(arch)]['wall_s']:.0f} s, "
+            f"peak {groups[arch_name(arch)]['peak_rss_mib']:.0f} MiB")
+    return summarize(out, grid, seeds, config.total_steps, groups, log)
+
+
+def evaluate_members(out: Path, grid: list[Configuration], seeds: int) -> list[dict]:
+    from evade.experiments.evaluation import fly_agent, load_agent
+
+    rows = []
+    for c in grid:
+        for s in range(seeds):
+            d = out / "runs" / member_name(c.index, s)
+            o = fly_agent(load_agent(d)).outcome
+            rows.append({"index": c.index, "seed": s, "architecture": arch_name(c.arch), "lr0": c.lr0, "k": c.k,
+                         "evasion_distance_m": o["evasion_distance_m"], "residual_velocity_mps": o["residual_velocity_mps"],
+                         "escaped": bool(o["escaped"]), "crashed": bool(o["crashed"]), "run": str(d)})
+    return rows
+
+
+def _mean_std(values) -> str:
+    v = np.asarray(values, float)
+    return f"{v.mean():.4f}" if len(v) == 1 else f"{v.mean():.4f} ± {v.std(ddof=1):.4f}"
+
+
+def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) -> dict:
+    rows = evaluate_members(out, grid, seeds)
+    header = list(rows[0].keys())
+    write_table(out / "members", header, [[r[h] for h in header] for r in rows], "PPO sweep: every member")
+    paper = {r["index"]: r for r in paper_tables()["table5_ppo"]}
+    t5 = []
+    for c in grid:
+        mine = [r for r in rows if r["index"] == c.index]
+        p = paper.get(c.index, {})
+        t5.append([c.index, "-".join(str(n) for n in (8,) + c.arch + (2,)), "relu", int(c.k), c.lr0, steps,
+                   _mean_std([r["evasion_distance_m"] for r in mine]), _mean_std([r["residual_velocity_mps"] for r in mine]),
+                   f"{sum(r['escaped'] for r in mine)}/{len(mine)}",
+                   p.get("evasion_distance_m", ""), p.get("residual_velocity_mps", ""),
+                   "" if not p else ("yes" if p["evasion_distance_m"] > ESCAPE_DISTANCE_M else "no")])
+    header5 = ["index", "architecture", "activation", "k", "lr0", "steps", "evasion_distance_m", "residual_velocity_mps",
+               "escaped", "paper_evasion_distance_m", "paper_residual_velocity_mps", "paper_escaped"]
+    write_table(out / "table5", header5, t5,
+                f"Table 5 analogue: PPO, {steps:,} steps, {seeds} seed(s) (mean ± std), paper beside ours")
+    escaped = [r for r in rows if r["escaped"]]
+    best = max(escaped, key=lambda r: r["residual_velocity_mps"]) if escaped else None
+    if best is not None:
+        dst = out / "best"
+        tmp = out / ".best.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(best["run"], tmp)
+        shutil.rmtree(dst, ignore_errors=True)
+        tmp.replace(dst)
+    configs_escaping = sum(any(r["escaped"] for r in rows if r["index"] == c.index) for c in grid)
+    summary = {"steps": steps, "seeds": seeds, "configurations": len(grid),
+               "configurations_escaping": configs_escaping,
+               "members_escaping": len(escaped), "members": len(rows), "best": best, "groups": groups,
+               "wall_s": round(sum(g["wall_s"] for g in groups.values()), 1),
+               "peak_rss_mib": max(g["peak_rss_mib"] for g in groups.values())}
+    atomic_write(out / "best.json", json.dumps(summary, indent=1) + "\n")
+    plot_curves(out, grid, seeds)
+    if best:
+        log(f"best: configuration {best['index']} seed {best['seed']}: evasion {best['evasion_distance_m']:.3f} m, "
+            f"residual {best['residual_velocity_mps']:.3f} m/s -> {out / 'best'}")
+    else:
+        log("no member escaped: there is no best agent for the evolution-strategy stage")
+    log(f"{configs_escaping}/{len(grid)} configurations escape (any seed); tables in {out / 'table5.md'}")
+    return summary
+
+
+def plot_curves(out: Path, grid, seeds: int, window: int = 20) -> Path:
+    """Evasion distance and residual velocity per training episode, moving average over `window`
+    episodes, seed 0 of every configuration (the paper's Fig. 9, PPO part)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from evade.experiments.figures import _save
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    cmap = plt.get_cmap("tab10")
+    archs = list(dict.fromkeys(c.arch for c in grid))
+    for c in grid:
+        path = out / "runs" / member_name(c.index, 0) / "episodes.csv"
+        if not path.exists():
+            continue
+        data = np.genfromtxt(path, delimiter=",", names=True)
+        if data.size < 2:
+            continue
+        kernel = np.ones(min(window, data.size)) / min(window, data.size)
+        style = dict(color=cmap(archs.index(c.arch)), lw=0.9,
+                     ls="-" if c.lr0 >= 1e-3 else "--", alpha=0.9 if c.k == 2 else 0.55)
+        for ax, key in zip(axes, ("evasion_distance_m", "residual_velocity_mps")):
+            ax.plot(data["episode"][kernel.size - 1:], np.convolve(data[key], kernel, "valid"), **style,
+                    label=f"{c.index}: {arch_name(c.arch)} lr0 {c.lr0:g} k {c.k:g}" if key == "evasion_distance_m" else None)
+    axes[0].axhline(ESCAPE_DISTANCE_M, color="k", lw=0.8, ls=":")
+    axes[0].set_ylabel("evasion distance (m)")
+    axes[1].set_ylabel("residual velocity (m/s)")
+    axes[1].set_xlabel("training episode")
+    axes[0].set_title(f"PPO training curves (moving average of {window} episodes, seed 0)")
+    axes[0].legend(fontsize=6, ncol=3, loc="upper left")
+    return _save(fig, out / "training_curves.png")
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0].startswith("-"):
+        print("usage: python -m evade.experiments.sweep GROUP_DIR [--quiet]", file=sys.stderr)
+        return 2
+    run_group(Path(argv[0]), progress="--quiet" not in argv)
+    return 0
+
+
+if __name__ == "__main__":
+    import evade  # noqa: F401  (x64 and device setup before jax is used)
+
+    sys.exit(main(sys.argv[1:]))
