@@ -8,6 +8,8 @@ actions raise ValueError.
 
 from __future__ import annotations
 
+import functools
+
 
 import gymnasium
 import jax
@@ -60,6 +62,19 @@ def _python_info(info: dict) -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def _compiled(core: EscapeEnv, lookahead: bool, batched: bool):
+    """(reset, step) compiled once per environment configuration and shared by every instance (an
+    SB3 DummyVecEnv of 64 environments compiles once, not 64 times). Without lookahead (R_pv weighted
+    0) the step's refresh flag is statically off and the virtual engagement is not compiled."""
+    step = core.step_autoreset if batched else core.step
+    if not lookahead:
+        step = functools.partial(lambda f, key, state, action, params, refresh: f(key, state, action, params, False), step)
+    if batched:
+        return jax.jit(jax.vmap(core.reset, in_axes=(0, None))), jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None, None)))
+    return jax.jit(core.reset), jax.jit(step)
+
+
 class _Base:
     def _setup(self, scenario, virtual, reward, randomization):
         if scenario is None:
@@ -71,6 +86,10 @@ class _Base:
         self.scenario = scenario
         self.core = EscapeEnv(virtual)
         self.params = self.core.default_params(scenario, reward, randomization)
+        # With R_pv weighted 0 the virtual engagement is never flown (its outcome still is in info,
+        # as the one of the initial state).
+        self._lookahead = float(self.params.reward.pv_weight) != 0.0
+
 
 
 class EscapeGymEnv(_Base, gymnasium.Env):
@@ -83,8 +102,7 @@ class EscapeGymEnv(_Base, gymnasium.Env):
         self._setup(scenario, virtual, reward, randomization)
         self.observation_space = _observation_space()
         self.action_space = _action_space()
-        self._reset = jax.jit(self.core.reset)
-        self._step = jax.jit(self.core.step)
+        self._reset, self._step = _compiled(self.core, self._lookahead, False)
         self._key = jax.random.PRNGKey(0)  # unused by the deterministic dynamics
         self._state = None
         self._done = False
@@ -132,9 +150,7 @@ class EscapeVectorEnv(_Base, VectorEnv):
         self.single_action_space = _action_space()
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, num_envs)
-        core = self.core
-        self._reset = jax.jit(jax.vmap(core.reset, in_axes=(0, None)))
-        self._step = jax.jit(jax.vmap(core.step_autoreset, in_axes=(0, 0, 0, None, None)))
+        self._reset, self._step = _compiled(self.core, self._lookahead, True)
         self._key = jax.random.PRNGKey(seed)
         self._state = None
         self._t = 0
