@@ -1,4 +1,4 @@
-"""The command line: `evade simulate` output and errors, `evade reproduce` outputs."""
+"""The command line: `evade simulate` output and errors (`evade reproduce`: tests/test_reproduce.py)."""
 
 import json
 import subprocess
@@ -95,25 +95,3 @@ def test_entry_point_keeps_stdout_pure_and_exit_code(tmp_path):
     bad = subprocess.run(exe + ["simulate", "--schedule", str(tmp_path / "none.json")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and bad.stdout == "" and "evade: error:" in bad.stderr
-
-
-def test_reproduce_writes_tables_and_figures(tmp_path, capsys):
-    out = tmp_path / "results"
-    assert main(["reproduce", "--out", str(out)]) == 0
-    for stem in ("initial_state", "calibration", "engagements"):
-        assert (out / f"{stem}.csv").stat().st_size > 0 and (out / f"{stem}.md").stat().st_size > 0
-    for name in ("no_manoeuvre", "pull_up"):
-        for kind in ("trajectory", "distance", "commands"):
-            assert (out / "figures" / f"{name}_{kind}.png").read_bytes()[:4] == b"\x89PNG"
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["stages"]["engagements"]["status"] == "done"
-    assert summary["stages"]["ppo_sweep"]["status"].startswith("not run")
-    assert summary["outcomes"]["no_manoeuvre"]["evasion_distance_m"] < 1.0
-    assert summary["outcomes"]["pull_up"]["escaped"] is True
-    # Table 4: every quantity of the calibrated initial state equals the paper's to 1e-6.
-    import csv
-
-    with open(out / "initial_state.csv") as f:
-        for row in csv.DictReader(f):
-            assert abs(float(row["ours - paper"])) < 1e-6, row
-    assert not list(out.rglob("*.tmp*"))

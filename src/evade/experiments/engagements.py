@@ -82,8 +82,13 @@ def calibration_rows(scenario: Scenario) -> list[tuple]:
 
 
 def run_engagement_stage(scenario: Scenario, out_dir: Path) -> dict:
-    """Write initial_state.{csv,md}, calibration.{csv,md}, engagements.{csv,md}, the schedules and the
-    figures of each reference engagement under out_dir. Returns the outcomes by name."""
+    """Both halves below. Returns the reference outcomes by name."""
+    write_calibration(scenario, out_dir)
+    return run_reference_engagements(scenario, out_dir)
+
+
+def write_calibration(scenario: Scenario, out_dir: Path) -> None:
+    """initial_state.{csv,md} (the Table 4 analogue) and calibration.{csv,md} under out_dir."""
     out_dir = Path(out_dir)
     tables.write_table(
         out_dir / "initial_state", ("quantity", "paper (Table 4)", "ours", "ours - paper"),
@@ -93,6 +98,12 @@ def run_engagement_stage(scenario: Scenario, out_dir: Path) -> dict:
         out_dir / "calibration", ("solved quantity", "value"), calibration_rows(scenario),
         "Calibration: the scenario page's six unknowns and the derived PN gains",
     )
+
+
+def run_reference_engagements(scenario: Scenario, out_dir: Path) -> dict:
+    """engagements.{csv,md}, the schedules and the figures of each reference engagement (the Fig. 4
+    analogue) under out_dir. Returns the outcomes by name."""
+    out_dir = Path(out_dir)
     outcomes, rows = {}, []
     for name, (description, schedule) in reference_schedules(scenario).items():
         traj = fly(scenario, schedule)

@@ -1,50 +1,322 @@
-"""`evade reproduce`: the paper's pipeline, stage by stage, under one output folder.
+"""`evade reproduce`: the paper end to end, stage by stage, under one output folder, and the report.
 
-Stages so far: the scenario calibration (the Table 4 analogue) and the reference engagements (the
-Fig. 4 analogue). The learning stages (PPO sweep, SAC/DDPG, ES refinement) and the report are later
-issues; they are listed as not run, never faked.
+Stages, in order: the scenario calibration (Table 4 analogue), the no-manoeuvre baseline (Fig. 4
+analogue), the PPO sweep (Table 5, Fig. 9), the SAC and DDPG baselines (Fig. 9), the ES refinement
+(Tables 6 and 7, Figs. 10 and 11), and the report (REPORT.md, report.html).
+
+Each stage records that it finished in `stages/<stage>.json` (written last, atomically); a rerun
+skips finished stages and `--force STAGE` reruns one. The learning stages resume from their own
+checkpoints, so a run killed mid-stage (even kill -9) loses at most one checkpoint interval. Every
+table and checkpoint is written to a temporary file and renamed. A stage that is not built is
+reported as not run, never faked; numbers a stage did not measure are not shown.
 """
 
 from __future__ import annotations
 
+import base64
+import copy
+import html
 import json
 import platform
+import re
+import shutil
 import time
+import tomllib
 from pathlib import Path
 from typing import Callable
-
-import jax
 
 import evade
 from evade.engagement.scenario import Scenario
 from evade.experiments import engagements, tables
 
-NOT_YET_BUILT = ("ppo_sweep", "sac_ddpg", "es_refinement", "report")
+STAGES = ("calibration", "baseline", "ppo_sweep", "sac_ddpg", "es_refinement", "report")
+
+PRESETS: dict[str, dict] = {
+    "smoke": {
+        "ppo": {"configs": [1], "steps": 16384, "seeds": 1, "num_envs": 16, "rollout_steps": 64,
+                "checkpoint_every": 2},
+        "baselines": {"algos": ["sac", "ddpg"], "steps": 4096},
+        "es": {"setups": [], "generations": 3, "candidates": 8, "sigma": 0.01},
+    },
+    "quick": {
+        "ppo": {"configs": [1, 7, 13, 19], "steps": 1_000_000, "seeds": 2, "num_envs": 64, "rollout_steps": 64,
+                "checkpoint_every": 10},
+        "baselines": {"algos": ["sac", "ddpg"], "steps": 200_000},
+        "es": {"setups": [], "generations": 50, "candidates": 50, "sigma": 0.01},
+    },
+    "paper": {
+        "ppo": {"configs": list(range(1, 25)), "steps": 3_500_000, "seeds": 1, "num_envs": 64, "rollout_steps": 64,
+                "checkpoint_every": 10},
+        "baselines": {"algos": ["sac", "ddpg"], "steps": 3_500_000},
+        "es": {"setups": list(range(1, 13)), "generations": 200, "candidates": 200, "sigma": 0.01},
+    },
+}
+"""Budgets of each preset. smoke: at most 3 minutes (the tests run it); quick (the default): at most
+20 minutes on a 2-core machine, PPO escaping; paper: Tables 1-3, 5 and 6 in full. es.setups lists
+Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
+sigma."""
 
 
-def reproduce(out_dir: Path, scenario: Scenario, log: Callable[[str], None] = print) -> dict:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stages = {}
-    log("[1/2] calibration and reference engagements: start")
-    t0 = time.perf_counter()
-    outcomes = engagements.run_engagement_stage(scenario, out_dir)
-    stages["engagements"] = {"status": "done", "wall_s": round(time.perf_counter() - t0, 2)}
+class ReproduceError(ValueError):
+    """A bad preset, budget or stage name, or an output folder that holds another request."""
+
+
+def budgets(preset: str, toml_path: str | None = None, overrides: list[str] | None = None) -> dict:
+    """The preset's budgets, then a TOML file's tables ([ppo], [baselines], [es]), then KEY=VALUE
+    overrides (e.g. ppo.steps=200000, ppo.configs=[1,7]); every key and type is checked."""
+    if preset not in PRESETS:
+        raise ReproduceError(f"--preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    b = copy.deepcopy(PRESETS[preset])
+    items: list[tuple[str, object, str]] = []
+    if toml_path:
+        try:
+            data = tomllib.loads(Path(toml_path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ReproduceError(f"--budgets {toml_path}: {err}") from err
+        for section, values in data.items():
+            if not isinstance(values, dict):
+                raise ReproduceError(f"--budgets {toml_path}: {section!r} must be a table such as [ppo]")
+            items += [(f"{section}.{k}", v, toml_path) for k, v in values.items()]
+    for text in overrides or []:
+        if "=" not in text:
+            raise ReproduceError(f"--budget {text!r}: expected KEY=VALUE, e.g. ppo.steps=200000")
+        key, raw = text.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        items.append((key.strip(), value, "--budget"))
+    for key, value, source in items:
+        section, _, name = key.partition(".")
+        if section not in b or name not in b[section]:
+            known = ", ".join(f"{s}.{k}" for s in b for k in b[s])
+            raise ReproduceError(f"{source}: unknown budget {key!r}; known: {known}")
+        old = b[section][name]
+        if isinstance(old, bool) or type(value) is not type(old) and not (isinstance(old, float) and isinstance(value, int)):
+            raise ReproduceError(f"{source}: {key} = {value!r} must be a {type(old).__name__} like {old!r}")
+        if isinstance(old, (int, float)) and value <= 0:
+            raise ReproduceError(f"{source}: {key} = {value!r} must be positive")
+        b[section][name] = value
+    return b
+
+
+# --------------------------------------------------------------------------------------------------
+# Stages. Each returns {"headline": {...}, "sections": [(title, [relative paths of .md tables and
+# .png figures])]}; the report is assembled from these records.
+
+
+def _stage_calibration(scenario: Scenario, out: Path, b: dict, log) -> dict:
+    engagements.write_calibration(scenario, out)
+    return {"headline": {}, "sections": [
+        ("Initial state (Table 4) and calibration", ["initial_state.md", "calibration.md"])]}
+
+
+def _stage_baseline(scenario: Scenario, out: Path, b: dict, log) -> dict:
+    outcomes = engagements.run_reference_engagements(scenario, out)
     for name, o in outcomes.items():
         log(f"      {name}: evasion {o['evasion_distance_m']:.3f} m, residual {o['residual_velocity_mps']:.3f} m/s, "
             f"escaped {o['escaped']}")
-    log(f"[1/2] done in {stages['engagements']['wall_s']:.1f} s")
-    for name in NOT_YET_BUILT:
-        stages[name] = {"status": "not run: not built yet"}
-    summary = {
-        "evade": evade.__version__,
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "scenario": scenario.config.to_dict(),
-        "stages": stages,
-        "outcomes": outcomes,
-    }
-    tables.atomic_write(out_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
-    log(f"[2/2] wrote {out_dir / 'summary.json'}; stages not built yet: {', '.join(NOT_YET_BUILT)}")
+    figs = [f"figures/{n}_{k}.png" for n in outcomes for k in ("distance", "trajectory", "commands")]
+    return {"headline": {"outcomes": outcomes},
+            "sections": [("Reference engagements (Fig. 4 analogue)", ["engagements.md"] + figs)]}
+
+
+def _stage_ppo_sweep(scenario: Scenario, out: Path, b: dict, log) -> dict:
+    from evade.experiments.sweep import paper_grid, sweep_ppo
+    from evade.learners.ppo import PPOConfig
+
+    p = b["ppo"]
+    wanted = set(p["configs"])
+    grid = [c for c in paper_grid() if c.index in wanted]
+    if len(grid) != len(wanted):
+        raise ReproduceError(f"ppo.configs = {p['configs']}: Table 5 indices are 1-24")
+    config = PPOConfig(arch=grid[0].arch, total_steps=p["steps"], num_envs=p["num_envs"],
+                       rollout_steps=p["rollout_steps"])
+    summary = sweep_ppo(out / "ppo_sweep", scenario, config, grid, seeds=p["seeds"],
+                        checkpoint_every=p["checkpoint_every"], log=log)
+    best = summary["best"]
+    head = {"configurations_escaping": summary["configurations_escaping"], "configurations": summary["configurations"],
+            "best": None if best is None else {k: best[k] for k in ("index", "seed", "evasion_distance_m",
+                                                                     "residual_velocity_mps")},
+            "wall_s": summary["wall_s"], "peak_rss_mib": summary["peak_rss_mib"]}
+    return {"headline": head, "sections": [("PPO sweep (Table 5)", ["ppo_sweep/table5.md"]),
+                                           ("PPO training curves (Fig. 9, PPO)", ["ppo_sweep/training_curves.png"])]}
+
+
+STAGE_FUNCS: dict[str, Callable | None] = {
+    "calibration": _stage_calibration,
+    "baseline": _stage_baseline,
+    "ppo_sweep": _stage_ppo_sweep,
+    "sac_ddpg": None,
+    "es_refinement": None,
+}
+"""None: the stage is not built yet (reported as not run)."""
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def _machine() -> str:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+
+
+def _versions() -> dict:
+    import flax
+    import jax
+    import numpy
+    import optax
+    import scipy
+
+    return {"evade": evade.__version__, "python": platform.python_version(), "jax": jax.__version__,
+            "flax": flax.__version__, "optax": optax.__version__, "numpy": numpy.__version__, "scipy": scipy.__version__}
+
+
+def reproduce(out_dir: Path, scenario: Scenario, preset: str = "quick", budget_file: str | None = None,
+              overrides: list[str] | None = None, force: list[str] | None = None,
+              log: Callable[[str], None] = print) -> dict:
+    out = Path(out_dir)
+    b = budgets(preset, budget_file, overrides)
+    for name in force or []:
+        if name not in STAGES:
+            raise ReproduceError(f"--force {name!r}: stages are {', '.join(STAGES)}")
+    request = {"preset": preset, "budgets": b, "scenario": scenario.config.to_dict()}
+    req_path = out / "reproduce.json"
+    if req_path.exists():
+        saved = json.loads(req_path.read_text())
+        if saved != request:
+            raise ReproduceError(f"{out} holds a run with other budgets or scenario (preset {saved.get('preset')!r}); "
+                                 f"choose another --out")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        tables.atomic_write(req_path, json.dumps(request, indent=1) + "\n")
+    stage_dir = out / "stages"
+    for name in force or []:
+        (stage_dir / f"{name}.json").unlink(missing_ok=True)
+        if name in ("ppo_sweep", "sac_ddpg", "es_refinement"):
+            shutil.rmtree(out / {"ppo_sweep": "ppo_sweep", "sac_ddpg": "baselines", "es_refinement": "es"}[name],
+                          ignore_errors=True)
+
+    records = {}
+    n = len(STAGES)
+    for i, name in enumerate(STAGES[:-1], 1):
+        marker = stage_dir / f"{name}.json"
+        func = STAGE_FUNCS[name]
+        if func is None:
+            records[name] = {"status": "not run: not built yet"}
+            log(f"[{i}/{n}] {name}: not run (not built yet)")
+            continue
+        if marker.exists():
+            records[name] = json.loads(marker.read_text())
+            log(f"[{i}/{n}] {name}: finished earlier ({records[name]['wall_s']:.1f} s)")
+            continue
+        log(f"[{i}/{n}] {name}: start")
+        t0 = time.perf_counter()
+        rec = func(scenario, out, b, log)
+        rec.update(status="done", wall_s=round(time.perf_counter() - t0, 2))
+        tables.atomic_write(marker, json.dumps(rec, indent=1, default=str) + "\n")
+        records[name] = rec
+        log(f"[{i}/{n}] {name}: done in {rec['wall_s']:.1f} s")
+
+    log(f"[{n}/{n}] report: start")
+    t0 = time.perf_counter()
+    summary = {"preset": preset, "budgets": b, "versions": _versions(), "machine": _machine(),
+               "scenario": scenario.config.to_dict(), "stages": records}
+    write_report(out, summary)
+    summary["stages"]["report"] = {"status": "done", "wall_s": round(time.perf_counter() - t0, 2)}
+    tables.atomic_write(out / "summary.json", json.dumps(summary, indent=1, default=str) + "\n")
+    log(f"[{n}/{n}] report: done; {out / 'REPORT.md'}, {out / 'report.html'}")
     return summary
+
+
+# --------------------------------------------------------------------------------------------------
+# The report.
+
+
+def _report_markdown(out: Path, summary: dict) -> str:
+    lines = ["# evade: the paper reproduced", "",
+             "Hu et al., *Guidance Design for Escape Flight Vehicle Using Evolution Strategy Enhanced Deep "
+             "Reinforcement Learning* (IEEE Access 2024): the paper's published numbers beside ours.", "",
+             "## Run summary", "",
+             f"- preset: `{summary['preset']}`; budgets: `{json.dumps(summary['budgets'])}`",
+             f"- seeds: PPO seeds 0..{summary['budgets']['ppo']['seeds'] - 1}",
+             f"- machine: {summary['machine']}",
+             "- versions: " + ", ".join(f"{k} {v}" for k, v in summary["versions"].items()), "",
+             "| stage | status | wall time (s) |", "|---|---|---|"]
+    for name, rec in summary["stages"].items():
+        lines.append(f"| {name} | {rec['status']} | {rec.get('wall_s', '')} |")
+    lines.append("")
+    for name, rec in summary["stages"].items():
+        if rec.get("status") != "done":
+            continue
+        for title, paths in rec.get("sections", []):
+            lines += [f"## {title}", ""]
+            for rel in paths:
+                path = out / rel
+                if not path.exists():
+                    continue
+                if rel.endswith(".md"):
+                    lines += [path.read_text().strip(), ""]
+                else:
+                    lines += [f"![{Path(rel).stem}]({rel})", ""]
+    return "\n".join(lines) + "\n"
+
+
+def _md_to_html(md: str, out: Path) -> str:
+    """The report's own small Markdown (headings, lists, pipe tables, images, paragraphs) as HTML,
+    with every image embedded (base64), so report.html stands alone."""
+    body, table = [], []
+
+    def inline(text: str) -> str:
+        text = html.escape(text)
+        text = re.sub(r"`([^`]*)`", r"<code>\1</code>", text)
+        text = re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", text)
+        return re.sub(r"\*([^*]+)\*", r"<i>\1</i>", text)
+
+    def flush_table():
+        if not table:
+            return
+        rows = [r for r in table if not re.fullmatch(r"\|(\s*-+\s*\|)+", r.replace(":", ""))]
+        cells = [[c.strip() for c in r.strip().strip("|").split("|")] for r in rows]
+        out_rows = ["<tr>" + "".join(f"<th>{inline(c)}</th>" for c in cells[0]) + "</tr>"]
+        out_rows += ["<tr>" + "".join(f"<td>{inline(c)}</td>" for c in r) + "</tr>" for r in cells[1:]]
+        body.append("<table>" + "".join(out_rows) + "</table>")
+        table.clear()
+
+    for line in md.splitlines():
+        if line.startswith("|"):
+            table.append(line)
+            continue
+        flush_table()
+        m = re.fullmatch(r"!\[([^\]]*)\]\(([^)]+)\)", line.strip())
+        if m:
+            data = base64.b64encode((out / m.group(2)).read_bytes()).decode()
+            body.append(f'<p><img alt="{html.escape(m.group(1))}" src="data:image/png;base64,{data}"></p>')
+        elif line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            body.append(f"<h{level}>{inline(line[level:].strip())}</h{level}>")
+        elif line.startswith("- "):
+            body.append(f"<ul><li>{inline(line[2:])}</li></ul>")
+        elif line.strip():
+            body.append(f"<p>{inline(line)}</p>")
+    flush_table()
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;font-size:0.85em;margin:1em 0}td,th{border:1px solid #bbb;padding:2px 6px}"
+             "th{background:#eee}img{max-width:100%}")
+    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>evade report</title><style>{style}</style>"
+            f"</head><body>{''.join(body)}</body></html>\n")
+
+
+def write_report(out: Path, summary: dict) -> None:
+    md = _report_markdown(out, summary)
+    tables.atomic_write(out / "REPORT.md", md)
+    tables.atomic_write(out / "report.html", _md_to_html(md, out))

@@ -296,7 +296,10 @@ def plot_curves(out: Path, grid, seeds: int, window: int = 20) -> Path:
     axes[1].set_ylabel("residual velocity (m/s)")
     axes[1].set_xlabel("training episode")
     axes[0].set_title(f"PPO training curves (moving average of {window} episodes, seed 0)")
-    axes[0].legend(fontsize=6, ncol=3, loc="upper left")
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=6, ncol=3, loc="upper left")
+    else:
+        axes[0].text(0.5, 0.5, "no finished training episode yet", transform=axes[0].transAxes, ha="center")
     return _save(fig, out / "training_curves.png")
 
 

@@ -32,6 +32,8 @@ def save(path: str | Path, tree: Any, meta: dict) -> Path:
         f.flush()
         os.fsync(f.fileno())
     tmp.replace(path)
+    for stale in path.parent.glob(f".{path.name}.tmp*"):  # left by a writer killed mid-write
+        stale.unlink(missing_ok=True)
     return path
 
 

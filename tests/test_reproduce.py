@@ -1,0 +1,118 @@
+"""`evade reproduce`: the smoke preset in a fresh folder writes every expected file; killed mid-PPO
+(kill -9) and rerun, it resumes and ends with the same outputs; budgets and stages are checked."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+import evade  # noqa: F401
+from evade.cli import main
+from evade.experiments.reproduce import PRESETS, STAGES, ReproduceError, budgets
+from evade.learners import checkpoint as ckpt
+
+SMOKE = ["reproduce", "--preset", "smoke"]
+
+
+def expected_files(b: dict) -> list[str]:
+    files = ["reproduce.json", "summary.json", "REPORT.md", "report.html", "figures/no_manoeuvre_distance.png",
+             "figures/pull_up_trajectory.png", "figures/no_manoeuvre_commands.png"]
+    files += [f"{s}.{e}" for s in ("initial_state", "calibration", "engagements") for e in ("csv", "md")]
+    files += [f"ppo_sweep/{f}" for f in ("table5.csv", "table5.md", "members.csv", "best.json", "training_curves.png")]
+    files += [f"ppo_sweep/runs/c{i:02d}-s{s}/{f}" for i in b["ppo"]["configs"] for s in range(b["ppo"]["seeds"])
+              for f in ("run.json", "checkpoint.msgpack", "episodes.csv")]
+    files += [f"stages/{s}.json" for s in ("calibration", "baseline", "ppo_sweep")]
+    return files
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fresh") / "results"
+    t0 = time.perf_counter()
+    assert main(SMOKE + ["--out", str(out)]) == 0
+    return out, time.perf_counter() - t0
+
+
+def test_smoke_preset_writes_every_expected_file(smoke):
+    out, _ = smoke
+    for rel in expected_files(PRESETS["smoke"]):
+        assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
+    for png in out.rglob("*.png"):
+        assert png.read_bytes()[:4] == b"\x89PNG", png
+    assert not list(out.rglob("*.tmp*")) and not list(out.rglob(".*.tmp*"))
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["stages"]) == list(STAGES)
+    assert summary["stages"]["ppo_sweep"]["status"] == "done"
+    o = summary["stages"]["baseline"]["headline"]["outcomes"]
+    assert o["no_manoeuvre"]["evasion_distance_m"] < 1.0 and o["pull_up"]["escaped"] is True
+    with open(out / "initial_state.csv") as f:  # Table 4: every quantity equals the paper's to 1e-6
+        for row in csv.DictReader(f):
+            assert abs(float(row["ours - paper"])) < 1e-6, row
+    report = (out / "REPORT.md").read_text()
+    assert "Table 5 analogue" in report and "paper_residual_velocity_mps" in report
+    assert "| 1 | 8-64-64-2 | relu | 2 | 0.001 |" in report and "0.8194 | 67.2922 | no |" in report  # paper beside ours
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len([ln for ln in report.splitlines() if ln.startswith("![")])
+    for name, rec in summary["stages"].items():  # stages that did not run show no numbers
+        if rec["status"] != "done":
+            assert rec["status"].startswith("not run") and "headline" not in rec
+
+
+def test_rerun_skips_finished_stages_and_force_reruns_one(smoke, capsys):
+    out, _ = smoke
+    stamp = (out / "stages" / "ppo_sweep.json").stat().st_mtime_ns
+    assert main(SMOKE + ["--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "ppo_sweep: finished earlier" in err and "calibration: finished earlier" in err
+    assert (out / "stages" / "ppo_sweep.json").stat().st_mtime_ns == stamp
+    assert main(SMOKE + ["--out", str(out), "--force", "baseline"]) == 0
+    err = capsys.readouterr().err
+    assert "baseline: start" in err and "ppo_sweep: finished earlier" in err
+
+
+def test_killed_mid_ppo_resumes_and_finishes(smoke, tmp_path):
+    fresh, _ = smoke
+    out = tmp_path / "results"
+    proc = subprocess.Popen([sys.executable, "-m", "evade.cli"] + SMOKE + ["--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    group = out / "ppo_sweep" / "groups" / "64x64" / ckpt.FILENAME
+    deadline = time.time() + 400
+    while not group.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert group.exists(), "no PPO checkpoint before the kill"
+    assert ckpt.read_meta(group)[0]["update"] < PRESETS["smoke"]["ppo"]["steps"] // (16 * 64)
+    assert not (out / "stages" / "ppo_sweep.json").exists() and not (out / "REPORT.md").exists()
+    assert main(SMOKE + ["--out", str(out)]) == 0
+    for rel in expected_files(PRESETS["smoke"]):
+        assert (out / rel).is_file(), rel
+    assert not list(out.rglob(".*.tmp*"))
+    # Resumed from its checkpoint, the PPO run is bitwise the uninterrupted one.
+    member = "ppo_sweep/runs/c01-s0/checkpoint.msgpack"
+    assert (out / member).read_bytes() == (fresh / member).read_bytes()
+    assert (out / "ppo_sweep/table5.csv").read_text() == (fresh / "ppo_sweep/table5.csv").read_text()
+
+
+def test_budgets_are_checked(tmp_path, capsys):
+    assert budgets("smoke", overrides=["ppo.steps=32768"])["ppo"]["steps"] == 32768
+    assert budgets("quick", overrides=["ppo.configs=[1,2]"])["ppo"]["configs"] == [1, 2]
+    toml = tmp_path / "b.toml"
+    toml.write_text("[es]\ngenerations = 7\n")
+    assert budgets("paper", str(toml))["es"]["generations"] == 7
+    for bad, msg in (("ppo.stepz=1", "unknown budget 'ppo.stepz'"), ("ppo.steps=-5", "must be positive"),
+                     ("ppo.steps=abc", "must be a int"), ("ppo.steps", "expected KEY=VALUE")):
+        with pytest.raises(ReproduceError, match=msg):
+            budgets("smoke", overrides=[bad])
+    with pytest.raises(ReproduceError, match="choose one of"):
+        budgets("huge")
+    assert main(["reproduce", "--preset", "huge", "--out", str(tmp_path / "x")]) == 2
+    assert "choose one of" in capsys.readouterr().err
+    assert main(["reproduce", "--preset", "smoke", "--force", "nothing", "--out", str(tmp_path / "y")]) == 2
+    assert "--force 'nothing'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
