@@ -93,10 +93,22 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
     keys = jnp.stack([jax.random.PRNGKey(m["seed"]) for m in members])
     # The members step in lockstep: the refresh clock t is shared (a real branch, not a select).
     axes = TrainState(0, 0, 0, 0, 0, 0, 0, None)
-    init = jax.jit(jax.vmap(learner.init, in_axes=(0, None, 0), out_axes=axes))
+    init_one = jax.jit(learner.init)
+
+    def init(keys, env_params, schedules):
+        """Each member initialised on its own, then stacked: a vmapped `init` of a three-layer
+        network never returned on this machine (jax 0.10.2, CPU; reproducible in a fresh process,
+        with or without the compile cache, one or two devices; two-layer networks and a single init
+        were fine), most likely the batched QR of the orthogonal initialiser."""
+        states = [init_one(keys[i], env_params, jax.tree_util.tree_map(lambda x, i=i: x[i], schedules))
+                  for i in range(len(members))]
+        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+        return stacked._replace(t=states[0].t)
     chunk = jax.jit(jax.vmap(learner.train_chunk, in_axes=(axes, None, 0, None), out_axes=(axes, 0)), static_argnums=3)
 
     template = init(keys, env_params, schedules)
+    jax.block_until_ready(template)
+    (group_dir / HEARTBEAT).touch()
     ckpt_path = group_dir / ckpt.FILENAME
     run_dirs = [Path(spec["runs_dir"]) / member_name(m["index"], m["seed"]) for m in members]
     if ckpt_path.exists():
@@ -125,13 +137,14 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
             rows[i] += training._episode_rows(mine, first, config.batch_size, rows[i][-1][0] if rows[i] else 0)
             training._write_episodes(d / "episodes.csv", rows[i])
         ckpt.save(ckpt_path, ts, {"spec": spec, "update": int(ts.update[0])})
+        (group_dir / HEARTBEAT).touch()
         latest = max((r[-1] for r in rows if r), key=lambda r: r[2], default=None)
         bar.advance(n * config.batch_size * len(members), time.perf_counter() - t0, latest)
     bar.close()
 
     # Every member as a run of `evade train ppo`.
     for i, (m, d) in enumerate(zip(members, run_dirs)):
-        mine = TrainState(*[f if name == "t" else jax.tree_util.tree_map(lambda x: x[i], f)
+        mine = TrainState(*[f if name == "t" else jax.tree_util.tree_map(lambda x, i=i: x[i], f)
                             for name, f in zip(TrainState._fields, ts)])
         meta = training._meta(config, Schedule(jnp.float32(m["lr0"]), jnp.float32(m["k"])), m["seed"], scenario, env)
         atomic_write(d / "run.json", json.dumps(meta, indent=1) + "\n")
@@ -152,10 +165,44 @@ class SweepError(ValueError):
     """A sweep cannot run as asked (a different request in --out, or a worker failed)."""
 
 
+HEARTBEAT = "heartbeat"
+
+
+def _run_worker(gdir: Path, progress: bool, stall_timeout_s: float, log, max_restarts: int = 3) -> None:
+    """Run one group's worker process; restart it from its checkpoint if it stalls.
+
+    A stall: no heartbeat (written after the first compiled call and after every chunk) for
+    stall_timeout_s. Seen on this machine (jax 0.10.2, CPU): a worker's main thread waiting forever
+    on a result buffer while every XLA thread sat idle (a hang in the runtime, not a slow step); a
+    restart resumes from the last checkpoint and loses at most one checkpoint interval."""
+    cmd = [sys.executable, "-m", "evade.experiments.sweep", str(gdir)] + ([] if progress else ["--quiet"])
+    for attempt in range(max_restarts + 1):
+        (gdir / HEARTBEAT).unlink(missing_ok=True)
+        started = time.time()
+        proc = subprocess.Popen(cmd)
+        while proc.poll() is None:
+            time.sleep(2.0)
+            beat = gdir / HEARTBEAT
+            last = beat.stat().st_mtime if beat.exists() else started
+            if time.time() - last > stall_timeout_s:
+                proc.kill()
+                proc.wait()
+                log(f"\nworker {gdir.name} made no progress for {stall_timeout_s:.0f} s: killed, restarting "
+                    f"from its checkpoint ({attempt + 1}/{max_restarts})")
+                break
+        else:
+            if proc.returncode != 0:
+                raise SweepError(f"the worker for {gdir.name} failed (exit {proc.returncode}); "
+                                 f"rerun the same command to resume")
+            return
+    raise SweepError(f"the worker for {gdir.name} stalled {max_restarts + 1} times; rerun the same command to resume")
+
+
 def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int = 1, checkpoint_every: int = 10,
-              log: Callable[[str], None] = print, progress: bool = True) -> dict:
+              log: Callable[[str], None] = print, progress: bool = True, stall_timeout_s: float = 900.0) -> dict:
     """Run (or resume) the sweep into `out` and write its tables and figures. `config` is a PPOConfig
-    whose `arch` is replaced per group."""
+    whose `arch` is replaced per group. A worker with no heartbeat for `stall_timeout_s` (it covers
+    the first compilation) is restarted from its checkpoint."""
     out = Path(out)
     if seeds < 1:
         raise SweepError(f"--seeds {seeds} must be >= 1")
@@ -192,10 +239,7 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
             if not (gdir / "spec.json").exists():
                 atomic_write(gdir / "spec.json", json.dumps(spec, indent=1) + "\n")
             log(f"[group {gi}/{len(archs)}] {arch_name(arch)}: {len(members)} members x {config.total_steps:,} steps")
-            cmd = [sys.executable, "-m", "evade.experiments.sweep", str(gdir)] + ([] if progress else ["--quiet"])
-            rc = subprocess.run(cmd).returncode
-            if rc != 0:
-                raise SweepError(f"the worker for {arch_name(arch)} failed (exit {rc}); rerun the same command to resume")
+            _run_worker(gdir, progress, stall_timeout_s, log)
         groups[arch_name(arch)] = json.loads((gdir / "done.json").read_text())
         log(f"[group {gi}/{len(archs)}] done in {groups[arch_name(arch)]['wall_s']:.0f} s, "
             f"peak {groups[arch_name(arch)]['peak_rss_mib']:.0f} MiB")
