@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The test command of the README: set up .venv with the test extras (pytest, ambiance, and
-# Stable-Baselines3 with a CPU torch for the ecosystem test), then run the whole suite.
+# Stable-Baselines3 with a CPU torch for the ecosystem test, onnx + onnxruntime for the export
+# test), then run the whole suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-EXTRAS="test,sb3${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
+EXTRAS="test,sb3,export${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
 # torch is erratic with more than one thread on these 2-core machines.
 export OMP_NUM_THREADS=1
 # A private compile cache: tests must not depend on what an earlier run left in ~/.cache.

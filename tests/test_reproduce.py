@@ -26,7 +26,10 @@ def expected_files(b: dict) -> list[str]:
     files += [f"ppo_sweep/{f}" for f in ("table5.csv", "table5.md", "members.csv", "best.json", "training_curves.png")]
     files += [f"ppo_sweep/runs/c{i:02d}-s{s}/{f}" for i in b["ppo"]["configs"] for s in range(b["ppo"]["seeds"])
               for f in ("run.json", "checkpoint.msgpack", "episodes.csv")]
-    files += [f"stages/{s}.json" for s in ("calibration", "baseline", "ppo_sweep")]
+    files += [f"baselines/{f}" for f in ("comparison.csv", "comparison.md", "fig9.png")]
+    files += [f"es/{f}" for f in ("record.csv", "record.md", "evolution.png", "commands.png", "refine.json",
+                                   "checkpoint.msgpack")]
+    files += [f"stages/{s}.json" for s in STAGES[:-1]]
     return files
 
 

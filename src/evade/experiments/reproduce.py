@@ -39,7 +39,7 @@ PRESETS: dict[str, dict] = {
         "es": {"setups": [], "generations": 3, "candidates": 8, "sigma": 0.01},
     },
     "quick": {
-        "ppo": {"configs": [1, 7, 13, 19], "steps": 1_000_000, "seeds": 2, "num_envs": 64, "rollout_steps": 64,
+        "ppo": {"configs": [1, 7, 13, 19], "steps": 2_000_000, "seeds": 2, "num_envs": 64, "rollout_steps": 64,
                 "checkpoint_every": 10},
         "baselines": {"algos": ["sac", "ddpg"], "steps": 200_000},
         "es": {"setups": [], "generations": 50, "candidates": 50, "sigma": 0.01},
@@ -143,12 +143,58 @@ def _stage_ppo_sweep(scenario: Scenario, out: Path, b: dict, log) -> dict:
                                            ("PPO training curves (Fig. 9, PPO)", ["ppo_sweep/training_curves.png"])]}
 
 
+def _stage_sac_ddpg(scenario: Scenario, out: Path, b: dict, log) -> dict:
+    """SAC and DDPG at the baselines budget beside PPO (the sweep's best agent when there is one, else
+    a PPO run at the same budget), with the paper's Fig. 9."""
+    from evade.experiments.compare import compare
+
+    best = out / "ppo_sweep" / "best"
+    runs = {"ppo": best} if (best / "checkpoint.msgpack").exists() else {}
+    algos = ["ppo"] + [a for a in b["baselines"]["algos"] if a != "ppo"]
+    result = compare(out / "baselines", scenario, algos, steps=b["baselines"]["steps"], seed=0, runs=runs, log=log)
+    head = {r["algo"]: {k: r[k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped", "wall_s")}
+            for r in result["rows"]}
+    return {"headline": head, "sections": [("PPO, SAC and DDPG (Fig. 9)", ["baselines/comparison.md",
+                                                                         "baselines/fig9.png"])]}
+
+
+def _stage_es(scenario: Scenario, out: Path, b: dict, log) -> dict:
+    """The ES refinement of the sweep's best agent: Table 6's setups (paper preset) or one refinement."""
+    from evade.experiments.refine import RefineRequest, refine, refine_sweep_paper
+    from evade.learners import checkpoint as ckpt
+
+    best = out / "ppo_sweep" / "best"
+    note = None
+    if not (best / ckpt.FILENAME).exists():
+        # No member escaped (e.g. the smoke preset): refine the first member; the search keeps the
+        # best escaping candidate it finds, if any.
+        p = b["ppo"]
+        best = out / "ppo_sweep" / "runs" / f"c{min(p['configs']):02d}-s0"
+        note = f"no PPO agent escaped; refining {best.name}, which does not escape"
+        log(f"      {note}")
+    e = b["es"]
+    if e["setups"]:
+        summary = refine_sweep_paper(out / "es", str(best / ckpt.FILENAME), only=e["setups"], log=log)
+        return {"headline": {k: summary[k] for k in ("evaluations", "wall_s") if k in summary},
+                "sections": [("ES refinement (Table 6)", ["es/table6.md"]),
+                             ("ES record of the best setup (Table 7, Fig. 10) and commands (Fig. 11)",
+                              ["es/table7.md", "es/fig10.png", "es/fig11.png"])]}
+    request = RefineRequest(agent=str((best / ckpt.FILENAME).resolve()), generations=e["generations"],
+                            candidates=e["candidates"], sigma=float(e["sigma"]))
+    summary = refine(out / "es", request, log=log)
+    head = {k: summary[k] for k in ("start", "best", "evaluations", "wall_s") if k in summary}
+    if note:
+        head["note"] = note
+    return {"headline": head, "sections": [("ES refinement: successful attempts (Table 7, Fig. 10) and commands "
+                                            "(Fig. 11)", ["es/record.md", "es/evolution.png", "es/commands.png"])]}
+
+
 STAGE_FUNCS: dict[str, Callable | None] = {
     "calibration": _stage_calibration,
     "baseline": _stage_baseline,
     "ppo_sweep": _stage_ppo_sweep,
-    "sac_ddpg": None,
-    "es_refinement": None,
+    "sac_ddpg": _stage_sac_ddpg,
+    "es_refinement": _stage_es,
 }
 """None: the stage is not built yet (reported as not run)."""
 

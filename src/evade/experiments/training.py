@@ -1,14 +1,26 @@
-"""Training runs on disk: chunks of updates, per-episode metrics (CSV), checkpoints, resume, progress.
+"""Training runs on disk, the same for every learner (PPO, SAC, DDPG): chunks of updates, per-episode
+metrics (CSV), checkpoints, resume, progress, and optionally the deterministic policy evaluated as it
+trains.
 
 A run directory holds `run.json` (what was asked), `checkpoint.msgpack` (the whole training state,
-written every `checkpoint_every` updates) and `episodes.csv` (one row per finished episode). A
-resumed run continues from the checkpoint and is bitwise the run that was never stopped (on CPU):
-the same chunks of the same compiled function, from the same state.
+written every `checkpoint_every` updates; for SAC and DDPG it includes the replay buffer) and
+`episodes.csv` (one row per finished training episode). With `eval_every`, also `evaluations.csv`
+(the deterministic policy flown through the scenario every `eval_every` updates and at the end) and
+`best.msgpack` (the state whose evaluation ranked best by `evaluation.outcome_rank`, the paper's
+objective). A resumed run continues from the checkpoint and is bitwise the run that was never
+stopped (on CPU): the same chunks of the same compiled function, from the same state. The
+checkpoint's metadata carries `wall_s`, the training time summed over the run's sessions.
+
+A learner here is anything with PPO's interface: `config` (`total_steps`, `batch_size` = environment
+steps per update, `num_updates`, `to_dict()`), `env`, `init(key, env_params, schedule)`,
+`train_chunk(ts, env_params, schedule, n)` giving per-update `done` and episode outcomes, and a state
+with `update` and `params`.
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import sys
 import time
@@ -20,20 +32,24 @@ import numpy as np
 
 from evade.engagement.scenario import Scenario
 from evade.environment.env import EscapeEnv
+from evade.experiments.evaluation import algo_name, evaluate_params, outcome_rank
 from evade.experiments.tables import atomic_write
 from evade.learners import checkpoint as ckpt
-from evade.learners.ppo import PPO, PPOConfig, Schedule
+from evade.learners.common import Schedule
+from evade.learners.ppo import PPO, PPOConfig
 
 EPISODE_COLUMNS = ("episode", "update", "env_steps", "evasion_distance_m", "residual_velocity_mps", "escaped")
+EVALUATION_COLUMNS = ("update", "env_steps", "evasion_distance_m", "residual_velocity_mps", "escaped", "crashed")
+BEST_FILENAME = "best.msgpack"
 
 
 class RunError(ValueError):
     """A run directory cannot be used as asked (exists without --resume, or differs from the request)."""
 
 
-def _meta(config: PPOConfig, schedule: Schedule, seed: int, scenario: Scenario, env: EscapeEnv) -> dict:
+def _meta(config, schedule: Schedule, seed: int, scenario: Scenario, env: EscapeEnv, algo: str = "ppo") -> dict:
     return {
-        "algo": "ppo",
+        "algo": algo,
         "config": config.to_dict(),
         "lr0": float(schedule.lr0),
         "k": float(schedule.k),
@@ -73,51 +89,111 @@ def _write_episodes(path: Path, rows: list[tuple]) -> None:
     atomic_write(path, "\n".join(lines) + "\n")
 
 
-def train_ppo(out: Path, scenario: Scenario, config: PPOConfig, lr0: float, k: float, seed: int,
-              resume: bool = False, checkpoint_every: int = 10, env: EscapeEnv | None = None,
-              progress: bool = True, stop_after_updates: int | None = None) -> dict:
-    """Train one PPO agent into `out`. `stop_after_updates` ends early (for tests of resume)."""
+def _read_evaluations(path: Path, max_update: int) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [{"update": int(r["update"]), "env_steps": int(r["env_steps"]),
+                 "evasion_distance_m": float(r["evasion_distance_m"]),
+                 "residual_velocity_mps": float(r["residual_velocity_mps"]),
+                 "escaped": r["escaped"] == "True", "crashed": r["crashed"] == "True"}
+                for r in csv.DictReader(f) if int(r["update"]) <= max_update]
+
+
+def read_evaluations(run_dir: Path) -> list[dict]:
+    """A run's evaluations.csv as dicts (empty when it was trained without evaluation)."""
+    return _read_evaluations(Path(run_dir) / "evaluations.csv", 2**62)
+
+
+def _write_evaluations(path: Path, rows: list[dict]) -> None:
+    lines = [",".join(EVALUATION_COLUMNS)] + [",".join(str(r[c]) for c in EVALUATION_COLUMNS) for r in rows]
+    atomic_write(path, "\n".join(lines) + "\n")
+
+
+@functools.lru_cache(maxsize=8)
+def compiled(learner):
+    """The learner's jitted `init` and `train_chunk` (n static), kept per learner configuration so that
+    runs of the same configuration in one process (a resume, a comparison, tests) compile once."""
+    return jax.jit(learner.init), jax.jit(learner.train_chunk, static_argnums=3)
+
+
+def train_run(out: Path, learner, scenario: Scenario, schedule: Schedule, seed: int, resume: bool = False,
+              checkpoint_every: int = 10, progress: bool = True, stop_after_updates: int | None = None,
+              eval_every: int | None = None) -> dict:
+    """Train `learner` (PPO, SAC or DDPG) into `out`, or continue the run there with `resume`.
+    `eval_every` (updates) flies the deterministic policy as it trains (evaluations.csv, best.msgpack);
+    `stop_after_updates` ends early (for tests of resume)."""
     out = Path(out)
-    env = env or EscapeEnv()
+    env = learner.env
+    config = learner.config
     env_params = env.default_params(scenario)
-    schedule = Schedule(jnp.float32(lr0), jnp.float32(k))
-    meta = _meta(config, schedule, seed, scenario, env)
-    learner = PPO(config, env)
+    meta = _meta(config, schedule, seed, scenario, env, algo_name(learner))
     ckpt_path = out / ckpt.FILENAME
     episodes_path = out / "episodes.csv"
+    evals_path = out / "evaluations.csv"
 
-    template = jax.jit(learner.init)(jax.random.PRNGKey(seed), env_params, schedule)
+    if ckpt_path.exists() and not resume:
+        raise RunError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if not ckpt_path.exists() and resume and out.exists() and any(out.iterdir()):
+        raise RunError(f"--resume: {out} has no {ckpt.FILENAME} to resume from")
+    init, chunk = compiled(learner)
+    template = init(jax.random.PRNGKey(seed), env_params, schedule)
+    wall_s = 0.0
     if ckpt_path.exists():
-        if not resume:
-            raise RunError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
         ts, saved = ckpt.restore(ckpt_path, template)
         diff = sorted(k_ for k_ in meta if saved.get("run", {}).get(k_) != meta[k_])
         if diff:
             raise ckpt.CheckpointError(f"{ckpt_path} was trained with different settings ({', '.join(diff)}); "
                                        f"resume it with the same flags or choose another --out")
         rows = _read_episodes(episodes_path, int(ts.update))
+        evals = _read_evaluations(evals_path, int(ts.update))
+        wall_s = float(saved.get("wall_s", 0.0))
     else:
-        if resume and out.exists() and any(out.iterdir()):
-            raise RunError(f"--resume: {out} has no {ckpt.FILENAME} to resume from")
-        ts, rows = template, []
+        ts, rows, evals = template, [], []
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "run.json", json.dumps(meta, indent=1) + "\n")
+    best = max(evals, key=outcome_rank, default=None)
 
-    chunk = jax.jit(learner.train_chunk, static_argnums=3)
     total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
     bar = _Progress(config.num_updates * config.batch_size, int(ts.update) * config.batch_size, progress)
     while int(ts.update) < total:
         n = min(checkpoint_every, total - int(ts.update))
+        if eval_every:
+            n = min(n, eval_every - int(ts.update) % eval_every)
         first = int(ts.update)
         t0 = time.perf_counter()
         ts, metrics = chunk(ts, env_params, schedule, n)
         metrics = jax.device_get(metrics)
+        seconds = time.perf_counter() - t0
+        wall_s += seconds
+        update = int(ts.update)
         rows += _episode_rows(metrics, first, config.batch_size, rows[-1][0] if rows else 0)
         _write_episodes(episodes_path, rows)
-        ckpt.save(ckpt_path, ts, {"run": meta, "update": int(ts.update), "env_steps": int(ts.update) * config.batch_size})
-        bar.advance(n * config.batch_size, time.perf_counter() - t0, rows[-1] if rows else None)
+        if eval_every and (update % eval_every == 0 or update == config.num_updates):
+            o = evaluate_params(learner, scenario, ts.params, getattr(ts, "obs_norm", None), env_params)
+            row = {"update": update, "env_steps": update * config.batch_size, **{k: o[k] for k in EVALUATION_COLUMNS[2:]}}
+            evals.append(row)
+            _write_evaluations(evals_path, evals)
+            if best is None or outcome_rank(row) > outcome_rank(best):
+                best = row
+                ckpt.save(out / BEST_FILENAME, ts, {"run": meta, "update": update,
+                                                    "env_steps": update * config.batch_size, "evaluation": row})
+        ckpt.save(ckpt_path, ts, {"run": meta, "update": update, "env_steps": update * config.batch_size,
+                                  "wall_s": round(wall_s, 3)})
+        bar.advance(n * config.batch_size, seconds, rows[-1] if rows else None)
     bar.close()
-    return {"out": str(out), "updates": int(ts.update), "episodes": len(rows), "state": ts, "learner": learner}
+    return {"out": str(out), "updates": int(ts.update), "episodes": len(rows), "state": ts, "learner": learner,
+            "wall_s": wall_s, "best": best, "evaluations": evals}
+
+
+def train_ppo(out: Path, scenario: Scenario, config: PPOConfig, lr0: float, k: float, seed: int,
+              resume: bool = False, checkpoint_every: int = 10, env: EscapeEnv | None = None,
+              progress: bool = True, stop_after_updates: int | None = None, eval_every: int | None = None) -> dict:
+    """Train one PPO agent into `out` (`train_run` with PPO)."""
+    learner = PPO(config, env or EscapeEnv())
+    return train_run(out, learner, scenario, Schedule(jnp.float32(lr0), jnp.float32(k)), seed, resume=resume,
+                     checkpoint_every=checkpoint_every, progress=progress, stop_after_updates=stop_after_updates,
+                     eval_every=eval_every)
 
 
 class _Progress:

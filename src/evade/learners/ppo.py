@@ -15,8 +15,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from evade.environment.env import PV_MODES, EnvParams, EnvState, EscapeEnv, reward_params
+from evade.environment.env import PV_MODES, EnvParams, EnvState, EscapeEnv
+from evade.learners.common import Schedule, learning_rate, training_params
 from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob
+
+__all__ = ["PPO", "PPOConfig", "Schedule", "learning_rate", "ObsNorm", "TrainState", "Transition"]
 
 
 @dataclass(frozen=True)
@@ -104,19 +107,6 @@ class PPOConfig:
         return d
 
 
-class Schedule(NamedTuple):
-    """Eq. 14's l_B and k, as data."""
-
-    lr0: jnp.ndarray
-    k: jnp.ndarray
-
-
-def learning_rate(schedule: Schedule, env_steps, total_steps):
-    """Eq. 14: l_C = l_B ((S_T - S_E)/S_T)^k."""
-    frac = jnp.clip((total_steps - env_steps) / total_steps, 0.0, 1.0)
-    return schedule.lr0 * frac**schedule.k
-
-
 class ObsNorm(NamedTuple):
     mean: jnp.ndarray
     var: jnp.ndarray
@@ -191,13 +181,9 @@ class PPO:
 
     def training_params(self, env_params: EnvParams) -> EnvParams:
         """The environment's parameters with this config's reward weights, and the shaping discount
-        set to gamma (potential-based shaping must use the learner's discount)."""
-        c = self.config
-        base = env_params.reward
-        rp = reward_params(c.final_weight, c.pe_weight, c.pv_weight, c.pv_mode, discount=c.gamma)
-        rp = rp._replace(speed_gain=base.speed_gain, distance_gain_m=base.distance_gain_m,
-                         prospective_steps=base.prospective_steps)
-        return env_params._replace(reward=rp)
+        set to gamma (potential-based shaping must use the learner's discount); shared with SAC and
+        DDPG (evade.learners.common)."""
+        return training_params(env_params, self.config)
 
     def init(self, key, env_params: EnvParams, schedule: Schedule) -> TrainState:
         c = self.config

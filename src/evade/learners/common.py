@@ -1,0 +1,40 @@
+"""What every learner shares besides its networks: the paper's learning-rate schedule (eq. 14) and the
+training reward (the environment's reward with a learner's weights and discount).
+
+PPO, SAC and DDPG all train on the same reward, formed here from the same config fields
+(`final_weight`, `pe_weight`, `pv_weight`, `pv_mode`, `gamma`), so a comparison between them differs
+only in the algorithm.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from evade.environment.env import EnvParams, reward_params
+
+
+class Schedule(NamedTuple):
+    """Eq. 14's l_B and k, as data (a batch of them vmaps)."""
+
+    lr0: jnp.ndarray
+    k: jnp.ndarray
+
+
+def learning_rate(schedule: Schedule, env_steps, total_steps):
+    """Eq. 14: l_C = l_B ((S_T - S_E)/S_T)^k, S_E counted in environment steps."""
+    frac = jnp.clip((total_steps - env_steps) / total_steps, 0.0, 1.0)
+    return schedule.lr0 * frac**schedule.k
+
+
+def training_params(env_params: EnvParams, config) -> EnvParams:
+    """The environment's parameters with `config`'s reward weights (R_f, R_pe, R_pv and the R_pv form),
+    and the shaping discount set to `config.gamma` (potential-based shaping must use the learner's
+    discount). The scenario's own gains (K_v, the 30 m of eq. 10, n_ref) are kept."""
+    base = env_params.reward
+    rp = reward_params(config.final_weight, config.pe_weight, config.pv_weight, config.pv_mode,
+                       discount=config.gamma)
+    rp = rp._replace(speed_gain=base.speed_gain, distance_gain_m=base.distance_gain_m,
+                     prospective_steps=base.prospective_steps)
+    return env_params._replace(reward=rp)

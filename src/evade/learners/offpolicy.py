@@ -1,0 +1,291 @@
+"""What SAC and DDPG share: parallel environments feeding a replay buffer on the device, gradient
+steps interleaved with the environment steps, the Q-critics and their target networks. Each
+algorithm's file (sac.py, ddpg.py) holds only its actor, its exploration and its gradient step.
+
+The training loop is PureJaxRL-shaped: `init` and `train_chunk` are pure and jit end to end (the
+environments, the buffer and the updates all inside one compiled `lax.scan`).
+
+One *vector step* steps all `num_envs` environments once and writes their `num_envs` transitions to
+the buffer; then `gradient_steps` gradient steps follow, each on `minibatch_size` transitions drawn
+uniformly from the buffer. The update-to-data ratio (gradient steps per environment step) is
+therefore `gradient_steps / num_envs`. An *update* (the unit of the metrics, the checkpoints and
+`--checkpoint-every`, as for PPO) is `rollout_steps` vector steps, `num_envs * rollout_steps`
+environment steps. The first `learning_starts` environment steps take uniform random actions and no
+gradient step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from evade.environment.env import PV_MODES, EnvParams, EnvState, EscapeEnv
+from evade.learners import replay
+from evade.learners.common import Schedule, learning_rate, training_params
+from evade.learners.networks import Critic
+
+
+@dataclass(frozen=True)
+class OffPolicyConfig:
+    """Settings shared by SAC and DDPG. The paper gives the actor's architecture (Table 1) and the
+    budget (Table 2's S_T); it does not describe its SAC or DDPG, so the rest are the algorithms'
+    usual values except where this environment measured otherwise (docs/offpolicy.md)."""
+
+    name: ClassVar[str] = "offpolicy"
+
+    arch: tuple[int, ...] = (256, 256, 256)
+    """Actor hidden layers (Table 1, ReLU): the PPO sweep's best architecture, the paper's 6th."""
+    critic_arch: tuple[int, ...] = (256, 256)
+    """Q-critic hidden layers (ReLU), input (observation, action). The paper does not describe its
+    critics; two layers of 256 are SAC's and TD3's published size (and SB3's), and cost 2/3 of three."""
+    total_steps: int = 3_500_000
+    """S_T: environment steps of the whole run (the paper's 3.5M)."""
+    num_envs: int = 32
+    """Parallel environments stepped together (one vector step writes num_envs transitions)."""
+    rollout_steps: int = 128
+    """Vector steps per update (the unit of metrics and checkpoints): 32 x 128 = 4096 environment
+    steps, PPO's batch, so --checkpoint-every means the same number of environment steps."""
+    gradient_steps: int = 2
+    """Gradient steps after every vector step. The update-to-data ratio is gradient_steps / num_envs
+    = 1/16: 219k gradient steps over 3.5M environment steps, affordable on 2 CPU cores
+    (docs/offpolicy.md); the usual 1 would be 3.5M gradient steps, days here."""
+    minibatch_size: int = 256
+    """Transitions per gradient step (SAC's and SB3's 256)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (~77 MB on the device and in each checkpoint): the last
+    ~800 episodes of ~1250 steps."""
+    learning_starts: int = 10_000
+    """Environment steps of uniform random actions, with no gradient step, that fill the buffer first."""
+    gamma: float = 0.999
+    """Discount. As for PPO: episodes are ~1200 steps and the reward that matters comes at the end;
+    0.999 keeps 0.3 of it at the start, 0.99 would keep 1e-5."""
+    tau: float = 0.005
+    """Polyak rate of the target networks: target <- (1 - tau) target + tau online, every gradient step."""
+    reward_scale: float = 0.01
+    """Rewards are multiplied by this before learning (PPO's): R_f is ~500-700, the per-step terms ~0.1-1."""
+    final_weight: float = 1.0
+    """Weight of R_f (eq. 10) in the training reward (PPO's default: the same reward for all three)."""
+    pe_weight: float = 0.01
+    """Weight of R_pe (eq. 13, rad/s); PPO's 0.01 = dt, which makes its sum the change of the LOS angle."""
+    pv_weight: float = 0.0
+    """Weight of R_pv (eq. 12, the virtual engagement); PPO's 0 (which also skips the virtual
+    engagement, the dominant cost of a step)."""
+    pv_mode: str = "potential"
+    """How R_pv is formed when pv_weight > 0 (see evade.environment.env.PV_MODES)."""
+
+    def __post_init__(self):
+        n = self.name
+        for field in ("total_steps", "num_envs", "rollout_steps", "gradient_steps", "minibatch_size", "buffer_size"):
+            v = getattr(self, field)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{n}.{field} = {v!r} must be a positive integer")
+        if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
+            raise ValueError(f"{n}.learning_starts = {self.learning_starts!r} must be an integer >= 0")
+        for field in ("arch", "critic_arch"):
+            sizes = getattr(self, field)
+            if not sizes or any(not isinstance(s, int) or s < 1 for s in sizes):
+                raise ValueError(f"{n}.{field} = {sizes!r} must be a non-empty tuple of positive layer sizes")
+        if self.buffer_size < self.num_envs:
+            raise ValueError(f"{n}.buffer_size = {self.buffer_size} is smaller than one vector step ({self.num_envs})")
+        if self.total_steps < self.batch_size:
+            raise ValueError(f"{n}.total_steps = {self.total_steps} is less than one update ({self.batch_size})")
+        if self.pv_mode not in PV_MODES:
+            raise ValueError(f"{n}.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
+        for field in ("final_weight", "pe_weight", "pv_weight", "reward_scale"):
+            if not isinstance(getattr(self, field), (int, float)):
+                raise ValueError(f"{n}.{field} = {getattr(self, field)!r} must be a number")
+        for field, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):
+            v = getattr(self, field)
+            if not lo < v <= hi:
+                raise ValueError(f"{n}.{field} = {v!r} must be in ({lo}, {hi}]")
+
+    @property
+    def batch_size(self) -> int:
+        """Environment steps per update (the name PPO's config uses for the same thing)."""
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_steps // self.batch_size
+
+    @property
+    def update_to_data(self) -> float:
+        """Gradient steps per environment step."""
+        return self.gradient_steps / self.num_envs
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["arch"] = list(self.arch)
+        d["critic_arch"] = list(self.critic_arch)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        d = dict(d)
+        d["arch"] = tuple(d["arch"])
+        d["critic_arch"] = tuple(d["critic_arch"])
+        return cls(**d)
+
+
+class TrainState(NamedTuple):
+    params: dict  # the algorithm's networks (online and target) and, for SAC, log alpha
+    opt_state: dict  # Adam moments per trained part
+    buffer: replay.ReplayBuffer
+    env_state: EnvState
+    obs: jnp.ndarray  # (num_envs, obs_size)
+    noise: jnp.ndarray  # (num_envs, action_size): the exploration process's state (DDPG's OU); reset per episode
+    key: jnp.ndarray
+    update: jnp.ndarray  # updates done
+    t: jnp.ndarray  # vector steps done (the virtual engagement's refresh clock; t * num_envs env steps)
+
+
+def polyak(target, online, tau):
+    """target <- (1 - tau) target + tau online, leaf by leaf."""
+    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+ADAM = optax.scale_by_adam()
+"""Adam's moments (b1 0.9, b2 0.999, eps 1e-8); the step size is applied by `adam_step` so that it can
+follow eq. 14 in environment steps."""
+
+
+def adam_step(params, grads, opt_state, lr):
+    """One Adam step of size lr (a traced scalar)."""
+    updates, opt_state = ADAM.update(grads, opt_state, params)
+    return jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates), opt_state
+
+
+class QCritics:
+    """n Q-functions Q(s, a), each the shared `Critic` MLP on the concatenated observation and action;
+    their parameters are stacked on a leading axis (one batched matmul for all)."""
+
+    def __init__(self, hidden: tuple[int, ...], n: int):
+        self.net = Critic(hidden)
+        self.n = n
+
+    def init(self, key, obs_size: int, action_size: int):
+        dummy = jnp.zeros((obs_size + action_size,), jnp.float32)
+        return jax.vmap(self.net.init, in_axes=(0, None))(jax.random.split(key, self.n), dummy)
+
+    def __call__(self, params, obs, action):
+        """(n, batch) Q-values."""
+        x = jnp.concatenate([obs.astype(jnp.float32), action.astype(jnp.float32)], axis=-1)
+        return jax.vmap(self.net.apply, in_axes=(0, None))(params, x)
+
+
+class OffPolicy:
+    """The shared off-policy learner. Subclasses (SAC, DDPG) define:
+    `init_params(key) -> params` and `trained` (the names of the parts Adam updates),
+    `explore(params, noise, obs, key) -> (action in [-1, 1], noise)`,
+    `learn(params, opt_state, batch, key, lr) -> (params, opt_state, losses)` (one gradient step),
+    `act(params, norm, obs)` (the deterministic action) and `loss_names`."""
+
+    loss_names: tuple[str, ...] = ()
+    trained: tuple[str, ...] = ()
+
+    def __init__(self, config: OffPolicyConfig, env: EscapeEnv):
+        self.config = config
+        self.env = env
+
+    def __hash__(self):
+        return hash((type(self), self.config, self.env))
+
+    def __eq__(self, other):
+        return type(other) is type(self) and (other.config, other.env) == (self.config, self.env)
+
+    def init(self, key, env_params: EnvParams, schedule: Schedule) -> TrainState:
+        """A fresh state: networks, Adam moments, an empty buffer, the environments reset. (`schedule`
+        is taken for the signature PPO's `init` has; eq. 14 is applied in `train_chunk`.)"""
+        del schedule
+        c = self.config
+        k_params, k_env, key = jax.random.split(key, 3)
+        params = self.init_params(k_params)
+        opt_state = {name: ADAM.init(params[name]) for name in self.trained}
+        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_env, c.num_envs), env_params)
+        buffer = replay.init(c.buffer_size, self.env.obs_size, self.env.num_actions)
+        noise = jnp.zeros((c.num_envs, self.env.num_actions), jnp.float32)
+        zero = jnp.zeros((), jnp.int32)
+        return TrainState(params, opt_state, buffer, env_state, obs, noise, key, zero, zero)
+
+    def _gradient_steps(self, params, opt_state, buffer, key, lr):
+        c = self.config
+
+        def one(carry, k):
+            params, opt_state = carry
+            k_sample, k_learn = jax.random.split(k)
+            batch = replay.sample(buffer, k_sample, c.minibatch_size)
+            params, opt_state, losses = self.learn(params, opt_state, batch, k_learn, lr)
+            return (params, opt_state), losses
+
+        (params, opt_state), losses = jax.lax.scan(one, (params, opt_state), jax.random.split(key, c.gradient_steps))
+        return params, opt_state, jax.tree_util.tree_map(jnp.mean, losses)
+
+    def vector_step(self, ts: TrainState, env_params: EnvParams, schedule: Schedule):
+        """One step of every environment into the buffer, then `gradient_steps` gradient steps (once
+        `learning_starts` environment steps are in). `env_params` must already carry the training
+        reward (`training_params`)."""
+        c = self.config
+        n = c.num_envs
+        key, k_act, k_rand, k_env, k_learn = jax.random.split(ts.key, 5)
+        t = ts.t + 1
+        policy_action, noise = self.explore(ts.params, ts.noise, ts.obs, k_act)
+        random_action = jax.random.uniform(k_rand, policy_action.shape, jnp.float32, -1.0, 1.0)
+        warmup = (t - 1) * n < c.learning_starts
+        action = jnp.where(warmup, random_action, policy_action)
+        obs, env_state, reward, terminated, truncated, info = jax.vmap(
+            self.env.step_autoreset, in_axes=(0, 0, 0, None, None))(
+            jax.random.split(k_env, n), ts.env_state, action, env_params,
+            self.env.refresh_due(t) if c.pv_weight else False)
+        done = terminated | truncated
+        # The transition leads to the episode's own last observation, not the next episode's first.
+        next_obs = jnp.where(done[:, None], info["final_observation"], obs)
+        buffer = replay.add(ts.buffer, replay.Batch(ts.obs, action, reward.astype(jnp.float32) * c.reward_scale,
+                                                    next_obs, terminated))
+        noise = jnp.where(done[:, None], 0.0, noise)
+        lr = learning_rate(schedule, t * n, c.total_steps)
+        zeros = {name: jnp.zeros((), jnp.float32) for name in self.loss_names}
+        params, opt_state, losses = jax.lax.cond(
+            t * n >= c.learning_starts,
+            lambda: self._gradient_steps(ts.params, ts.opt_state, buffer, k_learn, lr),
+            lambda: (ts.params, ts.opt_state, zeros))
+        ts = ts._replace(params=params, opt_state=opt_state, buffer=buffer, env_state=env_state, obs=obs,
+                         noise=noise, key=key, t=t)
+        outcome = {"done": done, "evasion_distance_m": info["evasion_distance_m"].astype(jnp.float32),
+                   "residual_velocity_mps": info["residual_velocity_mps"].astype(jnp.float32),
+                   "escaped": info["escaped"]}
+        return ts, outcome, losses
+
+    def train_chunk(self, ts: TrainState, env_params: EnvParams, schedule: Schedule, n_updates: int):
+        """n_updates updates of rollout_steps vector steps each. Returns the new state and, per update,
+        the done flags and episode outcomes (rollout_steps, num_envs) and the mean losses, the same
+        metrics PPO's train_chunk gives."""
+        env_params = training_params(env_params, self.config)
+
+        def update(ts, _):
+            def step(ts, _):
+                ts, outcome, losses = self.vector_step(ts, env_params, schedule)
+                return ts, (outcome, losses)
+
+            ts, (outcome, losses) = jax.lax.scan(step, ts, None, self.config.rollout_steps)
+            metrics = dict(outcome, **jax.tree_util.tree_map(jnp.mean, losses))
+            return ts._replace(update=ts.update + 1), metrics
+
+        return jax.lax.scan(update, ts, None, n_updates)
+
+    # --- what each algorithm defines -------------------------------------------------------------
+
+    def init_params(self, key):
+        raise NotImplementedError
+
+    def explore(self, params, noise, obs, key):
+        raise NotImplementedError
+
+    def learn(self, params, opt_state, batch: replay.Batch, key, lr):
+        raise NotImplementedError
+
+    def act(self, params, norm, obs):
+        raise NotImplementedError
