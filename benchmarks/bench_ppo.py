@@ -27,7 +27,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import evade  # noqa: E402,F401
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 from _common import machine_info, peak_rss_mib, report  # noqa: E402
 from evade.engagement.scenario import build_scenario  # noqa: E402

@@ -2,7 +2,6 @@
 numbers, the best-agent rule, resume after kill -9, and refusal of a different request."""
 
 import csv
-import json
 import signal
 import subprocess
 import sys
