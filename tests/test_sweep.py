@@ -97,9 +97,44 @@ def test_table5_puts_the_paper_beside_ours_and_best_is_the_rule(small_sweep):
     if escaped:
         top = max(escaped, key=lambda m: float(m["residual_velocity_mps"]))
         assert summary["best"]["index"] == int(top["index"]) and summary["best"]["seed"] == int(top["seed"])
-        assert (out / "best" / ckpt.FILENAME).read_bytes() == (out / "runs" / member_name(int(top["index"]), int(top["seed"])) / ckpt.FILENAME).read_bytes()
+        # The agent handed on is the member's best evaluated state.
+        src = out / "runs" / member_name(int(top["index"]), int(top["seed"])) / "best.msgpack"
+        assert (out / "best" / ckpt.FILENAME).read_bytes() == src.read_bytes()
     else:
         assert summary["best"] is None and not (out / "best").exists()
+
+
+def test_each_member_is_judged_by_its_best_evaluation(small_sweep):
+    """Every update each member's deterministic policy is flown (batched); members.csv reports the
+    best by the paper's objective, which is the state saved in best.msgpack and flown again."""
+    from evade.experiments.evaluation import evaluate_params, load_agent, outcome_rank
+
+    out, grid, _ = small_sweep
+    with open(out / "members.csv") as f:
+        members = list(csv.DictReader(f))
+    for m in members:
+        d = out / "runs" / member_name(int(m["index"]), int(m["seed"]))
+        with open(d / "evaluations.csv") as f:
+            evals = list(csv.DictReader(f))
+        assert [int(e["update"]) for e in evals] == list(range(1, TINY.num_updates + 1))
+        for e in evals:
+            e["escaped"] = e["escaped"] == "True"
+            e["crashed"] = e["crashed"] == "True"
+        top = max(evals, key=outcome_rank)
+        meta, _ = ckpt.read_meta(d / "best.msgpack")
+        assert meta["update"] == int(top["update"]) == int(m["best_update"])
+        agent = load_agent(d / "best.msgpack")
+        o = evaluate_params(agent.learner, agent.scenario, agent.params, agent.obs_norm)
+        assert o["residual_velocity_mps"] == pytest.approx(float(top["residual_velocity_mps"]), rel=1e-9)
+        assert o["evasion_distance_m"] == pytest.approx(float(m["evasion_distance_m"]), rel=1e-9)
+        # The final state is reported beside it and ranks no higher.
+        final = {"escaped": m["final_escaped"] == "True", "crashed": False,
+                 "residual_velocity_mps": float(m["final_residual_velocity_mps"]),
+                 "evasion_distance_m": float(m["final_evasion_distance_m"])}
+        best = {"escaped": m["escaped"] == "True", "crashed": m["crashed"] == "True",
+                "residual_velocity_mps": float(m["residual_velocity_mps"]),
+                "evasion_distance_m": float(m["evasion_distance_m"])}
+        assert outcome_rank(final) <= outcome_rank(best)
 
 
 def test_rerun_skips_finished_groups_and_refuses_another_request(small_sweep, scenario):
@@ -139,8 +174,9 @@ def test_a_killed_sweep_resumes_to_the_same_parameters(tmp_path):
     a = (straight / "runs" / member_name(7, 0) / ckpt.FILENAME).read_bytes()
     b = (killed / "runs" / member_name(7, 0) / ckpt.FILENAME).read_bytes()
     assert a == b
-    assert (killed / "runs" / member_name(7, 0) / "episodes.csv").read_text() == \
-        (straight / "runs" / member_name(7, 0) / "episodes.csv").read_text()
+    for name in ("episodes.csv", "evaluations.csv", "best.msgpack"):
+        assert (killed / "runs" / member_name(7, 0) / name).read_bytes() == \
+            (straight / "runs" / member_name(7, 0) / name).read_bytes(), name
 
 
 def test_sweep_cli_rejects_bad_input(tmp_path, capsys):
@@ -150,6 +186,8 @@ def test_sweep_cli_rejects_bad_input(tmp_path, capsys):
     assert "no configuration [25]" in capsys.readouterr().err
     assert main(["sweep", "ppo", "--seeds", "0", "--out", str(tmp_path / "c")]) == 2
     assert "--seeds" in capsys.readouterr().err
+    assert main(["sweep", "ppo", "--eval-every", "-1", "--out", str(tmp_path / "e")]) == 2
+    assert "--eval-every" in capsys.readouterr().err
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "keep.txt").write_text("mine")
     assert main(["sweep", "ppo", "--only", "1", "--steps", "4096", "--out", str(tmp_path / "d")]) == 2

@@ -223,7 +223,8 @@ def cmd_evaluate(args) -> int:
 def _ppo_config(args, arch):
     from evade.learners.ppo import PPOConfig
 
-    extra = {k: getattr(args, k) for k in ("gae_lambda", "init_log_std", "pe_weight", "pv_weight", "pv_mode")
+    extra = {k: getattr(args, k) for k in ("gae_lambda", "init_log_std", "final_log_std", "anneal_fraction", "bound_coef",
+                                          "pe_weight", "pv_weight", "pv_mode")
              if getattr(args, k, None) is not None}
     return PPOConfig(arch=arch, total_steps=args.steps, num_envs=args.num_envs, rollout_steps=args.rollout_steps,
                      **extra)
@@ -234,6 +235,10 @@ def _add_ppo_tuning(p) -> None:
     g = p.add_argument_group("PPO tuning (defaults: evade.learners.ppo.PPOConfig)")
     g.add_argument("--gae-lambda", type=float, help="GAE lambda (default 1.0)")
     g.add_argument("--init-log-std", type=float, help="initial log-std of the policy (default 0.0)")
+    g.add_argument("--final-log-std", type=float,
+                   help="anneal the log-std (not learned) linearly to this value (default: learned)")
+    g.add_argument("--anneal-fraction", type=float, help="fraction of --steps over which it anneals (default 1.0)")
+    g.add_argument("--bound-coef", type=float, help="penalty on the policy mean outside [-1, 1] (default 0)")
     g.add_argument("--pe-weight", type=float, help="weight of R_pe, eq. 13 (default 0.01)")
     g.add_argument("--pv-weight", type=float, help="weight of R_pv, eq. 12; > 0 flies the virtual engagement (default 0)")
     g.add_argument("--pv-mode", choices=("potential", "prospective", "none"), help="how R_pv is formed")
@@ -258,6 +263,8 @@ def cmd_sweep_ppo(args) -> int:
             raise ValueError(f"--seeds {args.seeds} must be >= 1")
         if args.checkpoint_every < 1:
             raise ValueError(f"--checkpoint-every {args.checkpoint_every} must be >= 1")
+        if args.eval_every < 0:
+            raise ValueError(f"--eval-every {args.eval_every} must be >= 0 (0: judge the final policy only)")
         if not args.stall_timeout > 0:
             raise ValueError(f"--stall-timeout {args.stall_timeout} must be positive")
     except ValueError as err:
@@ -266,7 +273,7 @@ def cmd_sweep_ppo(args) -> int:
     _log(f"evade sweep ppo: {len(grid)} configurations x {args.seeds} seed(s) x {config.total_steps:,} steps -> {args.out}")
     try:
         sweep_ppo(Path(args.out), scenario, config, grid, seeds=args.seeds, checkpoint_every=args.checkpoint_every,
-                  log=_log, stall_timeout_s=args.stall_timeout)
+                  log=_log, stall_timeout_s=args.stall_timeout, eval_every=args.eval_every)
     except (SweepError, CheckpointError) as err:
         raise UsageError(str(err)) from err
     return 0
@@ -468,6 +475,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--num-envs", type=int, default=64, help="parallel environments per run")
     sp.add_argument("--rollout-steps", type=int, default=64, help="steps per environment per update")
     sp.add_argument("--checkpoint-every", type=int, default=10, metavar="N", help="updates between checkpoints")
+    sp.add_argument("--eval-every", type=int, default=1, metavar="N",
+                    help="updates between deterministic evaluations; a member's result is its best (default 1; "
+                         "0: the final policy)")
     sp.add_argument("--scenario", metavar="FILE.toml", help="scenario config (default: the scenario page's)")
     sp.add_argument("--out", required=True, metavar="DIR", help="sweep directory (rerun to resume)")
     sp.add_argument("--stall-timeout", type=float, default=900.0, metavar="S",

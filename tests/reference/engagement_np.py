@@ -12,6 +12,9 @@ Conventions (scenario.md, plus those fixed by the project lead):
   (3) both vehicles advance by one RK4 step, commands held.
 - The engagement ends at the first n >= 1 with d(t_n) >= d(t_{n-1}) (and d(t_{n-1}) > 0), or when
   the EFV's altitude h(t_n) < 0 (crash, wins over the distance test), or is truncated at t_max.
+- The PFV's lag (pfv_lag_s = tau > 0; docs/robustness.md): the angles flown over step i are the lag's
+  state at t_{i+1} with PN's command u_i held over the step, delta_{i+1} = u_i + (delta_i - u_i)
+  exp(-dt/tau); delta_0 is Table 4's (alpha_P, beta_P). tau = 0 flies u_i.
 - Degrees appear only in the public API (config, schedule, commands, report); radians inside.
 
 Public API: `calibrate`, `simulate`, `simulate_trajectory`, `integrate_segment_rk4`,
@@ -67,6 +70,7 @@ DEFAULTS = {
     "pfv_angle_max_deg": 20.0,
     "nav_ratio": 5.0,  # effective navigation ratio N'
     "b": 1.0,  # gravity compensation weight in n_y
+    "pfv_lag_s": 0.0,  # first-order lag of the PFV's angles behind PN's commands (s); 0: none
     # Initial state (Table 4 and scenario.md "Initial state")
     "d0_m": 2000.0,
     "v_E0_mps": 98.0640,
@@ -552,6 +556,8 @@ def _engage(schedule, record, overrides):
 
     y = np.array([cal["r_E"], cal["v_E"], cal["r_P"], cal["v_P"]])
     cmd_E = np.array([p["alpha_E0_deg"], p["heel_E0_deg"]])
+    tau = p["pfv_lag_s"]
+    flown_P = np.radians([p["alpha_P0_deg"], p["beta_P0_deg"]])  # the lag's state (rad)
     d_prev = float(np.linalg.norm(y[0] - y[2]))
 
     states = [y.copy()]
@@ -563,7 +569,10 @@ def _engage(schedule, record, overrides):
         cmd_E = cmd_E + np.clip(target - cmd_E, -rl, rl)
         cmd_E = np.array([min(max(cmd_E[0], -a_max), a_max), min(max(cmd_E[1], -g_max), g_max)])
         # (2) PFV PN commands from the states at t_i.
-        cmd_P = pn_commands_rad(y[0], y[1], y[2], y[3], cal, p)
+        cmd_P = np.array(pn_commands_rad(y[0], y[1], y[2], y[3], cal, p))
+        if tau > 0.0:  # the lag's exact solution over the step, PN's command held
+            cmd_P = cmd_P + (flown_P - cmd_P) * math.exp(-dt / tau)
+        flown_P = cmd_P
         # (3) Both vehicles, RK4, commands held.
         y_new = rk4_step(y, np.radians(cmd_E), np.array(cmd_P), dt, cal, p)
         n = i + 1

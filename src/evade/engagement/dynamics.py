@@ -35,12 +35,17 @@ class EngagementParams(NamedTuple):
     k1_s: jnp.ndarray  # PN gain: load (g) per LOS rate (rad/s)
     k2_rad_per_g: jnp.ndarray  # angle per load
     gravity_compensation: jnp.ndarray  # b
+    pfv_lag_s: jnp.ndarray | None = None
+    """Time constant of a first-order lag between PN's commands and the angles the PFV flies (s);
+    None (the scenario page's PFV): no lag, and none compiled, so the engagement is bitwise the
+    unlagged one. Not a scenario-config field: set it on the calibrated parameters,
+    `params._replace(pfv_lag_s=jnp.asarray(0.1))` (docs/robustness.md)."""
 
 
 class EngagementState(NamedTuple):
     """The state at t_i = step * dt: geocentric positions and velocities, the EFV's commands
-    (alpha, heel) in force over the step that ended at t_i, and the PFV's PN commands (alpha, beta)
-    of that step."""
+    (alpha, heel) in force over the step that ended at t_i, and the PFV's angles (alpha, beta) flown
+    over that step: PN's commands, through the lag when `pfv_lag_s` > 0 (then also the lag's state)."""
 
     r_e: jnp.ndarray
     v_e: jnp.ndarray
@@ -112,6 +117,19 @@ def pn_commands(params: EngagementParams, state: EngagementState):
     return jnp.clip(params.k2_rad_per_g * jnp.stack([n_y, n_z]), -lim, lim)
 
 
+def lag_pfv_command(params: EngagementParams, flown, commanded):
+    """The angles the PFV flies over the coming step: a first-order lag d(delta)/dt = (u - delta)/tau
+    from the angles `flown` over the step before toward PN's `commanded` u, held over the step.
+    The update is the lag's exact solution over one step with u held,
+    delta_{i+1} = delta_i + (1 - exp(-dt/tau)) (u_i - delta_i), and delta_{i+1} is flown over step i
+    (so that tau = 0 flies u_i itself). A convex combination of saturated angles, it stays
+    inside the saturation."""
+    tau = params.pfv_lag_s
+    lagged = tau > 0.0
+    gain = -jnp.expm1(-params.dt_s / jnp.where(lagged, tau, 1.0))
+    return jnp.where(lagged, flown + gain * (commanded - flown), commanded)
+
+
 def limit_efv_command(params: EngagementParams, efv_cmd, delta):
     """Clip a command change to the rate limit, then the commands to their ranges (Fig. 3, stage 1)."""
     rate = params.efv_rate_limit_rad
@@ -138,11 +156,14 @@ def derivative(params: EngagementParams, efv_cmd, pfv_cmd):
 
 def step(params: EngagementParams, state: EngagementState, efv_cmd, integrator=integrate.rk4_step):
     """Advance t_i -> t_{i+1} with the EFV's (already limited) commands for this step: PN from the
-    states at t_i, then classical RK4 (or another `integrate` step) with all commands held.
+    states at t_i (through the PFV's lag, `lag_pfv_command`), then classical RK4 (or another
+    `integrate` step) with all commands held.
 
     Returns (next_state, efv_accel_at_start): the EFV's acceleration at t_i under this step's commands,
     which the closest-approach refinement needs."""
     pfv_cmd = pn_commands(params, state)
+    if params.pfv_lag_s is not None:  # static: without a lag the graph is the unlagged one
+        pfv_cmd = lag_pfv_command(params, state.pfv_cmd, pfv_cmd)
     y = Kinematics(state.r_e, state.v_e, state.r_p, state.v_p)
     y_next, k1 = integrator(derivative(params, efv_cmd, pfv_cmd), y, params.dt_s)
     nxt = EngagementState(*y_next, efv_cmd, pfv_cmd, state.step + 1)

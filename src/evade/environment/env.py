@@ -10,6 +10,11 @@ jittable and vmappable, and the parameters are data, so a batch of environments 
 - Action (2,) in [-1, 1]: the change of (alpha, heel) as a fraction of the rate limit. Zero keeps the
   commands.
 - Reward (paper eqs. 9-13): R_f at the end, plus per step R_pe + R_pv, each with its weight.
+
+`EscapeEnv(domain=...)` trains over a distribution of engagements (`randomize.Domain`,
+docs/robustness.md): each reset draws the geometry, the pursuer (N', b, lag) and the observation
+noise, and its state (`RandomizedEnvState`) carries the episode's draw. Without a domain the
+environment, its state and its numbers are the paper's single engagement, unchanged.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from evade.engagement.dynamics import (
 )
 from evade.environment import randomize
 from evade.environment.virtual import VirtualConfig, prospective_outcome
+from evade.physics import vec
 
 OBS_SIZE = 8
 ACTION_SIZE = 2
@@ -92,6 +98,7 @@ class EnvParams(NamedTuple):
     obs_scale: ObsScale
     initial_prospective: sim.Outcome  # the virtual engagement from the calibrated initial state
     initial_potential: jnp.ndarray  # its Phi
+    episode: randomize.EpisodeRandomization  # the pursuer and noise draw (an EscapeEnv with a domain)
 
 
 class EnvState(NamedTuple):
@@ -101,13 +108,40 @@ class EnvState(NamedTuple):
     done: jnp.ndarray  # the episode has ended (terminated or truncated)
 
 
-def observation(params: EnvParams, state: EngagementState) -> jnp.ndarray:
-    delta, w = relative_launch(params.engagement, state.r_e, state.v_e, state.r_p, state.v_p)
+class RandomizedEnvState(NamedTuple):
+    """The state of an `EscapeEnv` with a domain: EnvState's fields and the episode's draw. (A class
+    of its own, so that the default environment's state, which checkpoints hold, is unchanged.)"""
+
+    engagement: EngagementState
+    prospective: sim.Outcome
+    potential: jnp.ndarray
+    done: jnp.ndarray
+    episode: randomize.EpisodeDraw  # this episode's pursuer and observation noise
+
+
+def _observation(params: EnvParams, delta, w, efv_cmd) -> jnp.ndarray:
     s = params.obs_scale
     return jnp.concatenate([
         delta / s.position_m, w / s.velocity_mps,
-        jnp.stack([state.efv_cmd[0] / s.alpha_rad, state.efv_cmd[1] / s.heel_rad]),
+        jnp.stack([efv_cmd[0] / s.alpha_rad, efv_cmd[1] / s.heel_rad]),
     ]).astype(jnp.float32)
+
+
+def observation(params: EnvParams, state: EngagementState) -> jnp.ndarray:
+    delta, w = relative_launch(params.engagement, state.r_e, state.v_e, state.r_p, state.v_p)
+    return _observation(params, delta, w, state.efv_cmd)
+
+
+def noisy_observation(key, params: EnvParams, state: EngagementState, std) -> jnp.ndarray:
+    """The observation with isotropic Gaussian noise on the relative position and velocity, of std
+    `std` times each vector's magnitude (a seeker-like error that shrinks with the range); the
+    commands are the EFV's own and exact. std = 0 gives `observation` bitwise."""
+    delta, w = relative_launch(params.engagement, state.r_e, state.v_e, state.r_p, state.v_p)
+    k_pos, k_vel = jax.random.split(key)
+    noisy_delta = delta + std * vec.norm(delta) * jax.random.normal(k_pos, (3,), jnp.float64)
+    noisy_w = w + std * vec.norm(w) * jax.random.normal(k_vel, (3,), jnp.float64)
+    exact = std <= 0.0
+    return _observation(params, jnp.where(exact, delta, noisy_delta), jnp.where(exact, w, noisy_w), state.efv_cmd)
 
 
 def final_reward(rp: RewardParams, o: sim.Outcome) -> jnp.ndarray:
@@ -136,26 +170,37 @@ class EscapeEnv:
     """The escape-and-pursuit environment. Hashable and static: pass it to jit as a static argument
     or close over it."""
 
-    def __init__(self, virtual: VirtualConfig | None = None):
+    def __init__(self, virtual: VirtualConfig | None = None, domain: randomize.Domain | None = None):
         self.virtual = virtual if virtual is not None else VirtualConfig()
+        self.domain = domain
 
     def __hash__(self):
-        return hash(self.virtual)
+        return hash((self.virtual, self.domain))
 
     def __eq__(self, other):
-        return isinstance(other, EscapeEnv) and other.virtual == self.virtual
+        return isinstance(other, EscapeEnv) and (other.virtual, other.domain) == (self.virtual, self.domain)
 
     def __repr__(self):
-        return f"EscapeEnv({self.virtual})"
+        return f"EscapeEnv({self.virtual})" if self.domain is None else f"EscapeEnv({self.virtual}, {self.domain})"
 
     num_actions = ACTION_SIZE
     obs_size = OBS_SIZE
 
     def default_params(self, scenario, reward: RewardParams | None = None,
-                       randomization: randomize.RandomizationParams | None = None) -> EnvParams:
-        """Environment parameters for a calibrated scenario; defaults follow the scenario page."""
+                       randomization: randomize.RandomizationParams | None = None,
+                       episode: randomize.EpisodeRandomization | None = None) -> EnvParams:
+        """Environment parameters for a calibrated scenario; defaults follow the scenario page, and
+        with a domain the randomisations are the domain's."""
         cfg = scenario.config
         rp = reward if reward is not None else reward_params()
+        if self.domain is not None:
+            randomization = self.domain.randomization(scenario) if randomization is None else randomization
+            episode = self.domain.episode(scenario) if episode is None else episode
+        elif episode is None:
+            episode = randomize.episode_off(cfg.pfv.nav_ratio)
+        elif bool(episode.enabled):
+            raise ValueError("an episode randomisation (pursuer, noise) needs EscapeEnv(domain=...): its state "
+                             "carries the episode's draw")
         o0 = jax.jit(prospective_outcome, static_argnums=1)(scenario.params, self.virtual, scenario.initial_state)
         return EnvParams(
             engagement=scenario.params,
@@ -168,6 +213,7 @@ class EscapeEnv:
             ),
             initial_prospective=o0,
             initial_potential=final_reward(rp, o0),
+            episode=episode,
         )
 
     def refresh_due(self, t):
@@ -183,8 +229,32 @@ class EscapeEnv:
         first refresh; a constant potential at the start shifts the return by a constant and leaves
         the optimal policy unchanged."""
         eng = randomize.initial_state(key, params.engagement, params.initial, params.randomization)
-        state = EnvState(eng, params.initial_prospective, params.initial_potential, jnp.zeros((), bool))
-        return observation(params, eng), state
+        if self.domain is None:
+            state = EnvState(eng, params.initial_prospective, params.initial_potential, jnp.zeros((), bool))
+            return observation(params, eng), state
+        draw = randomize.draw_episode(jax.random.fold_in(key, 1), params.engagement, params.episode)
+        return self.start(jax.random.fold_in(key, 2), params, eng, draw)
+
+    def start(self, key, params: EnvParams, engagement: EngagementState, draw: randomize.EpisodeDraw):
+        """(obs, state) of an episode from a given initial state and draw (an env with a domain; `key`
+        draws the first observation's noise). `reset` is this from its own draws."""
+        if self.domain is None:
+            raise ValueError("EscapeEnv.start needs an environment with a domain")
+        state = RandomizedEnvState(engagement, params.initial_prospective, params.initial_potential,
+                                   jnp.zeros((), bool), draw)
+        return self._observe(key, params, state, engagement), state
+
+    def engagement_params(self, params: EnvParams, state) -> EngagementParams:
+        """The engagement's parameters of this episode: the scenario's, with the episode's pursuer
+        when the environment has a domain."""
+        if self.domain is None:
+            return params.engagement
+        return randomize.apply_episode(params.engagement, state.episode, params.episode, self.domain.lagged)
+
+    def _observe(self, key, params: EnvParams, state, engagement: EngagementState):
+        if self.domain is None or not self.domain.noisy:  # static: no noise, none compiled
+            return observation(params, engagement)
+        return noisy_observation(key, params, engagement, state.episode.obs_noise_std)
 
     def step(self, key, state: EnvState, action, params: EnvParams, refresh=True):
         """One step of Fig. 3 with the agent's action as stage 1. Not auto-resetting (see
@@ -195,8 +265,8 @@ class EscapeEnv:
         compiled step). `info` carries every key of
         `evade simulate --json` (the outcome so far; final when the episode ends), the prospective
         outcome as prospective_*, and the reward terms."""
-        del key  # the dynamics are deterministic; the key is part of the gymnax signature
-        ep = params.engagement
+        # The dynamics are deterministic; the key draws the observation noise (an env with a domain).
+        ep = self.engagement_params(params, state)
         prev = state.engagement
         delta = jnp.clip(jnp.asarray(action, jnp.float64), -1.0, 1.0) * ep.efv_rate_limit_rad
         cmd = limit_efv_command(ep, prev.efv_cmd, delta)
@@ -225,11 +295,11 @@ class EscapeEnv:
         )
         reward = rp.final_weight * r_f + rp.pe_weight * r_pe + rp.pv_weight * r_pv
         done = end.ended | end.truncated
-        new_state = EnvState(nxt, prospective, phi_next, done)
+        new_state = state._replace(engagement=nxt, prospective=prospective, potential=phi_next, done=done)
         info = dict(o._asdict())
         info.update({f"prospective_{k}": v for k, v in prospective._asdict().items()})
         info.update(reward_final=r_f, reward_pe=r_pe, reward_pv=r_pv)
-        return observation(params, nxt), new_state, reward, end.ended, end.truncated, info
+        return self._observe(key, params, state, nxt), new_state, reward, end.ended, end.truncated, info
 
     def step_autoreset(self, key, state: EnvState, action, params: EnvParams, refresh=True):
         """`step`, then a reset where the episode ended: the returned obs and state are the new

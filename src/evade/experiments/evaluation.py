@@ -1,9 +1,15 @@
 """Flying a trained agent: load it from a run directory or checkpoint (PPO, SAC or DDPG, by the run's
 `algo`), and fly the deterministic policy (PPO's and SAC's mean action, DDPG's actor without noise)
-through one engagement, recorded like `simulate.fly`."""
+through one engagement, recorded like `simulate.fly`.
+
+A run trained over a distribution of engagements (`evade train ppo --randomize`) holds its
+`randomize.Domain` in `randomization.json` beside the checkpoint: its training state has the
+randomised environment's structure. Loaded, its agent flies like any other (the nominal engagement
+here; `evade.experiments.robustness` for the distribution)."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -16,11 +22,33 @@ from evade.engagement.config import ScenarioConfig
 from evade.engagement.scenario import Scenario, build_scenario
 from evade.engagement.simulate import Outcome, Trajectory, outcome_dict
 from evade.environment.env import EscapeEnv
+from evade.environment.randomize import Domain
 from evade.learners import checkpoint as ckpt
 from evade.learners.common import Schedule
 from evade.learners.ddpg import DDPG, DDPGConfig
 from evade.learners.ppo import PPO, PPOConfig
 from evade.learners.sac import SAC, SACConfig
+
+DOMAIN_FILENAME = "randomization.json"
+"""Beside a run's checkpoint: the Domain it was trained over (absent: the paper's single engagement)."""
+
+
+def run_domain(run_dir: str | Path) -> Domain | None:
+    """The Domain a run directory was trained over, None for the paper's single engagement."""
+    path = Path(run_dir) / DOMAIN_FILENAME
+    if not path.exists():
+        return None
+    try:
+        return Domain.from_dict(json.loads(path.read_text())["domain"])
+    except (OSError, KeyError, TypeError, ValueError) as err:
+        raise ckpt.CheckpointError(f"{path}: not a readable randomisation domain: {err}") from err
+
+
+def write_run_domain(run_dir: str | Path, domain: Domain) -> Path:
+    from evade.experiments.tables import atomic_write
+
+    return atomic_write(Path(run_dir) / DOMAIN_FILENAME, json.dumps({"domain": domain.to_dict()}, indent=1) + "\n")
+
 
 LEARNERS = {"ppo": (PPO, PPOConfig), "sac": (SAC, SACConfig), "ddpg": (DDPG, DDPGConfig)}
 """Every learner by the `algo` name its runs record: (learner class, config class)."""
@@ -52,6 +80,7 @@ class Agent:
     scenario: Scenario
     meta: dict
     path: Path
+    domain: Domain | None = None  # what it was trained over (None: the paper's single engagement)
 
     @property
     def algo(self) -> str:
@@ -68,12 +97,16 @@ def load_agent(path: str | Path) -> Agent:
         raise ckpt.CheckpointError(f"{path}: unknown algorithm {algo!r} (known: {', '.join(LEARNERS)})")
     config = config_from_dict(algo, run["config"])
     scenario = build_scenario(ScenarioConfig.from_dict(run["scenario"]))
-    env = EscapeEnv()
-    learner = LEARNERS[algo][0](config, env)
+    domain = run_domain(path.parent)
+    env = EscapeEnv(domain=domain)  # the training environment: its state is in the checkpoint
+    learner_cls = LEARNERS[algo][0]
+    learner = learner_cls(config, env)
     schedule = Schedule(jnp.float32(run["lr0"]), jnp.float32(run["k"]))
     template = jax.jit(learner.init)(jax.random.PRNGKey(run["seed"]), env.default_params(scenario), schedule)
     ts, meta = ckpt.restore(path, template)
-    return Agent(learner, ts.params, getattr(ts, "obs_norm", None), scenario, meta, path)
+    if domain is not None:  # the agent flies the scenario's engagement unless asked otherwise
+        learner = learner_cls(config, EscapeEnv())
+    return Agent(learner, ts.params, getattr(ts, "obs_norm", None), scenario, meta, path, domain)
 
 
 @partial(jax.jit, static_argnums=(0, 4))
@@ -97,6 +130,41 @@ def _fly(learner, env_params, params, norm, n_steps: int):
 
     (_, _, info), states = jax.lax.scan(one, (obs, state, info0), None, n_steps)
     return state.engagement, states, info
+
+
+@partial(jax.jit, static_argnums=(0, 4))
+def _fly_outcomes(learner, env_params, params, norm, max_steps: int):
+    """The deterministic policy of every member of a batch (params and norm with a leading member
+    axis) through one engagement each, outcomes only: a while loop that ends when every flight has,
+    so it costs the longest flight's steps, not max_steps."""
+    env = learner.env
+    key = jax.random.PRNGKey(0)
+
+    def one(params, norm):
+        obs, state = env.reset(key, env_params)
+        _, _, _, _, _, info0 = env.step(key, state, jnp.zeros(2), env_params, False)
+        info0 = {k: jnp.zeros_like(info0[k]) for k in Outcome._fields}
+
+        def body(carry):
+            obs, state, _, i = carry
+            obs2, state2, _, _, _, info = env.step(key, state, learner.act(params, norm, obs), env_params, False)
+            return obs2, state2, {k: info[k] for k in Outcome._fields}, i + 1
+
+        def cond(carry):
+            return ~carry[1].done & (carry[3] < max_steps)
+
+        return jax.lax.while_loop(cond, body, (obs, state, info0, jnp.zeros((), jnp.int32)))[2]
+
+    return jax.vmap(one)(params, norm)
+
+
+def evaluate_batch(learner, scenario: Scenario, params, norm, env_params=None) -> list[dict]:
+    """`evaluate_params` for a batch of policies (a leading member axis on params and norm), flown in
+    one compiled, vmapped call: one outcome dict per member."""
+    env_params = learner.env.default_params(scenario) if env_params is None else env_params
+    info = jax.device_get(_fly_outcomes(learner, env_params, params, norm, scenario.config.max_steps))
+    n = len(jax.tree_util.tree_leaves(info)[0])
+    return [outcome_dict(Outcome(**{k: info[k][i] for k in Outcome._fields})) for i in range(n)]
 
 
 def fly_agent(agent: Agent) -> Trajectory:

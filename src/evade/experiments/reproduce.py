@@ -29,7 +29,7 @@ import evade
 from evade.engagement.scenario import Scenario
 from evade.experiments import engagements, tables
 
-STAGES = ("calibration", "baseline", "ppo_sweep", "sac_ddpg", "es_refinement", "report")
+STAGES = ("calibration", "baseline", "ppo_sweep", "sac_ddpg", "es_refinement", "optimum", "report")
 
 PRESETS: dict[str, dict] = {
     "smoke": {
@@ -37,24 +37,32 @@ PRESETS: dict[str, dict] = {
                 "checkpoint_every": 2},
         "baselines": {"algos": ["sac", "ddpg"], "steps": 4096},
         "es": {"setups": [], "generations": 3, "candidates": 8, "sigma": 0.01},
+        "optimum": {"starts": 2, "block_steps": [100], "iterations": [4], "learning_rate": [0.08],
+                    "polish_rounds": 1},
     },
     "quick": {
         "ppo": {"configs": [1, 7, 13, 19], "steps": 2_000_000, "seeds": 2, "num_envs": 64, "rollout_steps": 64,
                 "checkpoint_every": 10},
         "baselines": {"algos": ["sac", "ddpg"], "steps": 200_000},
         "es": {"setups": [], "generations": 50, "candidates": 50, "sigma": 0.01},
+        "optimum": {"starts": 8, "block_steps": [100, 25, 5], "iterations": [120, 80, 40],
+                    "learning_rate": [0.08, 0.04, 0.02], "polish_rounds": 10},
     },
     "paper": {
         "ppo": {"configs": list(range(1, 25)), "steps": 3_500_000, "seeds": 1, "num_envs": 64, "rollout_steps": 64,
                 "checkpoint_every": 10},
         "baselines": {"algos": ["sac", "ddpg"], "steps": 3_500_000},
         "es": {"setups": list(range(1, 13)), "generations": 200, "candidates": 200, "sigma": 0.01},
+        "optimum": {"starts": 32, "block_steps": [100, 25, 5, 1], "iterations": [120, 80, 60, 60],
+                    "learning_rate": [0.08, 0.04, 0.02, 0.01], "polish_rounds": 20},
     },
 }
 """Budgets of each preset. smoke: at most 3 minutes (the tests run it); quick (the default): at most
 20 minutes on a 2-core machine, PPO escaping; paper: Tables 1-3, 5 and 6 in full. es.setups lists
 Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
-sigma."""
+sigma. optimum: `evade optimize`'s settings (evade.engagement.optimize.OptimizeConfig; the paper
+preset's are its defaults, the others a coarser grid and fewer starts, so their optimum is a lower
+bound on the true one)."""
 
 
 class ReproduceError(ValueError):
@@ -97,7 +105,21 @@ def budgets(preset: str, toml_path: str | None = None, overrides: list[str] | No
         if isinstance(old, (int, float)) and value <= 0:
             raise ReproduceError(f"{source}: {key} = {value!r} must be positive")
         b[section][name] = value
+    optimize_config(b)
     return b
+
+
+def optimize_config(b: dict):
+    """The optimum stage's OptimizeConfig from the budgets (ReproduceError if they do not make one)."""
+    from evade.engagement.optimize import OptimizeConfig
+
+    o = b["optimum"]
+    try:
+        return OptimizeConfig(starts=o["starts"], block_steps=tuple(o["block_steps"]),
+                              iterations=tuple(o["iterations"]), learning_rate=tuple(float(x) for x in o["learning_rate"]),
+                              polish_rounds=o["polish_rounds"])
+    except (TypeError, ValueError) as err:
+        raise ReproduceError(f"optimum budgets {o}: {err}") from err
 
 
 # --------------------------------------------------------------------------------------------------
@@ -189,12 +211,52 @@ def _stage_es(scenario: Scenario, out: Path, b: dict, log) -> dict:
                                             "(Fig. 11)", ["es/record.md", "es/evolution.png", "es/commands.png"])]}
 
 
+def _learned_agents(out: Path) -> dict[str, Path]:
+    """The agents the learning stages saved: the sweep's best PPO agent, SAC's and DDPG's best
+    evaluated checkpoints, and the ES-refined agent."""
+    agents = {"PPO (sweep best)": out / "ppo_sweep" / "best" / "checkpoint.msgpack"}
+    for algo in ("sac", "ddpg"):
+        run = out / "baselines" / "runs" / algo
+        agents[algo.upper()] = run / "best.msgpack" if (run / "best.msgpack").exists() else run / "checkpoint.msgpack"
+    es_dir = out / "es" / "best" if (out / "es" / "best").exists() else out / "es"
+    agents["ES-enhanced PPO"] = es_dir / "checkpoint.msgpack"
+    return {name: path for name, path in agents.items() if path.exists()}
+
+
+def _stage_optimum(scenario: Scenario, out: Path, b: dict, log) -> dict:
+    """Beyond the paper: the optimal open-loop escape, the classical baselines and every learned
+    agent's gap to the optimum (evade optimize)."""
+    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.experiments.optimum import bound_violations, run_optimum_stage, write_gap_table
+
+    stage = run_optimum_stage(scenario, out / "optimum", optimize_config(b), log)
+    agents = {name: fly_agent(load_agent(path)).outcome for name, path in _learned_agents(out).items()}
+    head = {"optimum": {k: stage["optimum"][k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped")},
+            "agents": {n: {k: a[k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped")}
+                       for n, a in agents.items()}}
+    paths = [f"optimum/{p}" for p in stage["paths"]]
+    beaten = bound_violations(stage["optimum"], agents)
+    if beaten:
+        # The reduced budgets (smoke, quick) can stop short of the optimum; say so rather than fail.
+        head["note"] = (f"{', '.join(beaten)} beat this optimum: the optimiser's budget (optimum.*) was too small "
+                        f"for an upper bound; the gap table is not drawn")
+        log(f"      note: {head['note']}")
+    elif agents:
+        paths.insert(2, "optimum/" + Path(write_gap_table(out / "optimum", stage["optimum"], agents)).name)
+    return {"headline": head, "sections": [("Beyond the paper: the optimal escape, classical baselines and the gap "
+                                            "to the optimum", paths)]}
+
+
+STAGE_DIRS = {"ppo_sweep": "ppo_sweep", "sac_ddpg": "baselines", "es_refinement": "es", "optimum": "optimum"}
+"""The folder each learning stage writes (removed by --force STAGE)."""
+
 STAGE_FUNCS: dict[str, Callable | None] = {
     "calibration": _stage_calibration,
     "baseline": _stage_baseline,
     "ppo_sweep": _stage_ppo_sweep,
     "sac_ddpg": _stage_sac_ddpg,
     "es_refinement": _stage_es,
+    "optimum": _stage_optimum,
 }
 """None: the stage is not built yet (reported as not run)."""
 
@@ -248,9 +310,8 @@ def reproduce(out_dir: Path, scenario: Scenario, preset: str = "quick", budget_f
     stage_dir = out / "stages"
     for name in force or []:
         (stage_dir / f"{name}.json").unlink(missing_ok=True)
-        if name in ("ppo_sweep", "sac_ddpg", "es_refinement"):
-            shutil.rmtree(out / {"ppo_sweep": "ppo_sweep", "sac_ddpg": "baselines", "es_refinement": "es"}[name],
-                          ignore_errors=True)
+        if name in STAGE_DIRS:
+            shutil.rmtree(out / STAGE_DIRS[name], ignore_errors=True)
 
     records = {}
     n = len(STAGES)

@@ -74,7 +74,7 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
     from evade.engagement.config import ScenarioConfig
     from evade.engagement.scenario import build_scenario
     from evade.environment.env import EscapeEnv
-    from evade.experiments import training
+    from evade.experiments import evaluation, training
     from evade.learners import checkpoint as ckpt
     from evade.learners.ppo import PPO, PPOConfig, Schedule, TrainState
 
@@ -122,22 +122,57 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
         d.mkdir(parents=True, exist_ok=True)
 
     every = int(spec["checkpoint_every"])
+    eval_every = int(spec.get("eval_every", 0))
+    metas = [training._meta(config, Schedule(jnp.float32(m["lr0"]), jnp.float32(m["k"])), m["seed"], scenario, env)
+             for m in members]
+    if ckpt_path.exists():
+        evals = [training._read_evaluations(d / training.EVALUATIONS_FILENAME, int(ts.update[0])) for d in run_dirs]
+    else:
+        evals = [[] for _ in members]
+    best = [max(e, key=evaluation.outcome_rank, default=None) for e in evals]
+    pending_best: dict[int, tuple] = {}  # member -> (state, row): saved with the next checkpoint
+
+    def member_state(ts, i):
+        return TrainState(*[f if name == "t" else jax.tree_util.tree_map(lambda x, i=i: x[i], f)
+                            for name, f in zip(TrainState._fields, ts)])
+
     total = config.num_updates
     bar = training._Progress(total * config.batch_size * len(members), int(ts.update[0]) * config.batch_size * len(members),
                              progress)
     t_start = time.perf_counter()
     while int(ts.update[0]) < total:
-        n = min(every, total - int(ts.update[0]))
-        first = int(ts.update[0])
+        done_before = int(ts.update[0])
+        n = min(every - done_before % every, total - done_before)
+        if eval_every:
+            n = min(n, eval_every - done_before % eval_every)
         t0 = time.perf_counter()
         ts, metrics = chunk(ts, env_params, schedules, n)
         metrics = jax.device_get(metrics)
-        for i, d in enumerate(run_dirs):
+        update = int(ts.update[0])
+        for i in range(len(members)):
             mine = {k: v[i] for k, v in metrics.items()}
-            rows[i] += training._episode_rows(mine, first, config.batch_size, rows[i][-1][0] if rows[i] else 0)
-            training._write_episodes(d / "episodes.csv", rows[i])
-        ckpt.save(ckpt_path, ts, {"spec": spec, "update": int(ts.update[0])})
-        (group_dir / HEARTBEAT).touch()
+            rows[i] += training._episode_rows(mine, done_before, config.batch_size, rows[i][-1][0] if rows[i] else 0)
+        if eval_every and (update % eval_every == 0 or update == total):
+            outcomes = evaluation.evaluate_batch(learner, scenario, ts.params, ts.obs_norm, env_params)
+            for i, o in enumerate(outcomes):
+                row = {"update": update, "env_steps": update * config.batch_size,
+                       **{k: o[k] for k in training.EVALUATION_COLUMNS[2:]}}
+                evals[i].append(row)
+                if best[i] is None or evaluation.outcome_rank(row) > evaluation.outcome_rank(best[i]):
+                    best[i] = row
+                    pending_best[i] = (member_state(ts, i), row)
+        if update % every == 0 or update == total:
+            # Members' files first, then the group checkpoint: a kill between them redoes this chunk.
+            for i, d in enumerate(run_dirs):
+                training._write_episodes(d / "episodes.csv", rows[i])
+                if eval_every:
+                    training._write_evaluations(d / training.EVALUATIONS_FILENAME, evals[i])
+            for i, (state, row) in pending_best.items():
+                ckpt.save(run_dirs[i] / training.BEST_FILENAME, state,
+                          {"run": metas[i], "update": row["update"], "env_steps": row["env_steps"], "evaluation": row})
+            pending_best.clear()
+            ckpt.save(ckpt_path, ts, {"spec": spec, "update": update})
+            (group_dir / HEARTBEAT).touch()
         latest = max((r[-1] for r in rows if r), key=lambda r: r[2], default=None)
         bar.advance(n * config.batch_size * len(members), time.perf_counter() - t0, latest)
     bar.close()
@@ -199,21 +234,27 @@ def _run_worker(gdir: Path, progress: bool, stall_timeout_s: float, log, max_res
 
 
 def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int = 1, checkpoint_every: int = 10,
-              log: Callable[[str], None] = print, progress: bool = True, stall_timeout_s: float = 900.0) -> dict:
+              log: Callable[[str], None] = print, progress: bool = True, stall_timeout_s: float = 900.0,
+              eval_every: int = 1) -> dict:
     """Run (or resume) the sweep into `out` and write its tables and figures. `config` is a PPOConfig
     whose `arch` is replaced per group. A worker with no heartbeat for `stall_timeout_s` (it covers
-    the first compilation) is restarted from its checkpoint."""
+    the first compilation) is restarted from its checkpoint. Every `eval_every` updates (0: never)
+    each member's deterministic policy is flown (all members in one batched call); a member's result
+    is its best evaluation (the paper's objective, `outcome_rank`) and its `best.msgpack` that state."""
     out = Path(out)
     if seeds < 1:
         raise SweepError(f"--seeds {seeds} must be >= 1")
     if not grid:
         raise SweepError("the grid is empty")
+    if not isinstance(eval_every, int) or eval_every < 0:
+        raise SweepError(f"--eval-every {eval_every!r} must be a whole number of updates >= 0")
     request = {
         "grid": [{"index": c.index, "arch": list(c.arch), "lr0": c.lr0, "k": c.k} for c in grid],
         "seeds": seeds,
         "config": {k: v for k, v in config.to_dict().items() if k != "arch"},
         "scenario": scenario.config.to_dict(),
         "checkpoint_every": checkpoint_every,
+        "eval_every": eval_every,
     }
     req_path = out / "sweep.json"
     if req_path.exists():
@@ -225,14 +266,16 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
             raise SweepError(f"{out} is not empty and holds no sweep; choose another --out")
         atomic_write(req_path, json.dumps(request, indent=1) + "\n")
 
-    archs = list(dict.fromkeys(c.arch for c in grid))
+    # Cheapest architectures first (weights per layer pair), so that results come early.
+    archs = sorted(dict.fromkeys(c.arch for c in grid), key=lambda a: sum(x * y for x, y in zip(a, a[1:])))
     groups = {}
     for gi, arch in enumerate(archs, 1):
         gdir = out / "groups" / arch_name(arch)
         members = [{"index": c.index, "lr0": c.lr0, "k": c.k, "seed": s}
                    for c in grid if c.arch == arch for s in range(seeds)]
         spec = {"config": replace(config, arch=arch).to_dict(), "scenario": request["scenario"], "members": members,
-                "runs_dir": str((out / "runs").resolve()), "checkpoint_every": checkpoint_every}
+                "runs_dir": str((out / "runs").resolve()), "checkpoint_every": checkpoint_every,
+                "eval_every": eval_every}
         if (gdir / "done.json").exists():
             log(f"[group {gi}/{len(archs)}] {arch_name(arch)}: finished earlier")
         else:
@@ -247,16 +290,26 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
 
 
 def evaluate_members(out: Path, grid: list[Configuration], seeds: int) -> list[dict]:
+    """Each member's result: its best evaluated state (`best.msgpack`) when it was evaluated while
+    training, flown again here, beside its final state's outcome."""
     from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.experiments.training import BEST_FILENAME
+    from evade.learners import checkpoint as ckpt
 
     rows = []
     for c in grid:
         for s in range(seeds):
             d = out / "runs" / member_name(c.index, s)
-            o = fly_agent(load_agent(d)).outcome
+            final = fly_agent(load_agent(d)).outcome
+            best_path = d / BEST_FILENAME
+            o = fly_agent(load_agent(best_path)).outcome if best_path.exists() else final
+            update = ckpt.read_meta(best_path)[0].get("update") if best_path.exists() else None
             rows.append({"index": c.index, "seed": s, "architecture": arch_name(c.arch), "lr0": c.lr0, "k": c.k,
                          "evasion_distance_m": o["evasion_distance_m"], "residual_velocity_mps": o["residual_velocity_mps"],
-                         "escaped": bool(o["escaped"]), "crashed": bool(o["crashed"]), "run": str(d)})
+                         "escaped": bool(o["escaped"]), "crashed": bool(o["crashed"]), "best_update": update,
+                         "final_evasion_distance_m": final["evasion_distance_m"],
+                         "final_residual_velocity_mps": final["residual_velocity_mps"],
+                         "final_escaped": bool(final["escaped"]), "run": str(d)})
     return rows
 
 
@@ -290,6 +343,8 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
         tmp = out / ".best.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(best["run"], tmp)
+        if (tmp / "best.msgpack").exists():  # the agent is the member's best evaluated state
+            (tmp / "best.msgpack").replace(tmp / "checkpoint.msgpack")
         shutil.rmtree(dst, ignore_errors=True)
         tmp.replace(dst)
     configs_escaping = sum(any(r["escaped"] for r in rows if r["index"] == c.index) for c in grid)
@@ -321,7 +376,8 @@ def plot_curves(out: Path, grid, seeds: int, window: int = 20) -> Path:
 
     fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     cmap = plt.get_cmap("tab10")
-    archs = list(dict.fromkeys(c.arch for c in grid))
+    # Cheapest architectures first (weights per layer pair), so that results come early.
+    archs = sorted(dict.fromkeys(c.arch for c in grid), key=lambda a: sum(x * y for x, y in zip(a, a[1:])))
     for c in grid:
         path = out / "runs" / member_name(c.index, 0) / "episodes.csv"
         if not path.exists():

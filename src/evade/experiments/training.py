@@ -41,6 +41,7 @@ from evade.learners.ppo import PPO, PPOConfig
 EPISODE_COLUMNS = ("episode", "update", "env_steps", "evasion_distance_m", "residual_velocity_mps", "escaped")
 EVALUATION_COLUMNS = ("update", "env_steps", "evasion_distance_m", "residual_velocity_mps", "escaped", "crashed")
 BEST_FILENAME = "best.msgpack"
+EVALUATIONS_FILENAME = "evaluations.csv"
 
 
 class RunError(ValueError):
@@ -102,7 +103,7 @@ def _read_evaluations(path: Path, max_update: int) -> list[dict]:
 
 def read_evaluations(run_dir: Path) -> list[dict]:
     """A run's evaluations.csv as dicts (empty when it was trained without evaluation)."""
-    return _read_evaluations(Path(run_dir) / "evaluations.csv", 2**62)
+    return _read_evaluations(Path(run_dir) / EVALUATIONS_FILENAME, 2**62)
 
 
 def _write_evaluations(path: Path, rows: list[dict]) -> None:
@@ -130,7 +131,7 @@ def train_run(out: Path, learner, scenario: Scenario, schedule: Schedule, seed: 
     meta = _meta(config, schedule, seed, scenario, env, algo_name(learner))
     ckpt_path = out / ckpt.FILENAME
     episodes_path = out / "episodes.csv"
-    evals_path = out / "evaluations.csv"
+    evals_path = out / EVALUATIONS_FILENAME
 
     if ckpt_path.exists() and not resume:
         raise RunError(f"{out} already holds a run; pass --resume to continue it or choose another --out")

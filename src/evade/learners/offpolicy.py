@@ -51,8 +51,8 @@ class OffPolicyConfig:
     steps, PPO's batch, so --checkpoint-every means the same number of environment steps."""
     gradient_steps: int = 2
     """Gradient steps after every vector step. The update-to-data ratio is gradient_steps / num_envs
-    = 1/16: 219k gradient steps over 3.5M environment steps, affordable on 2 CPU cores
-    (docs/offpolicy.md); the usual 1 would be 3.5M gradient steps, days here."""
+    = 1/16: 219k gradient steps over 3.5M environment steps, ~25 min for SAC on this 2-core machine
+    (docs/offpolicy.md); the usual ratio 1 would be 3.5M gradient steps, ~6.5 h."""
     minibatch_size: int = 256
     """Transitions per gradient step (SAC's and SB3's 256)."""
     buffer_size: int = 1_000_000
@@ -168,8 +168,11 @@ class QCritics:
         self.n = n
 
     def init(self, key, obs_size: int, action_size: int):
+        # One by one, then stacked (bitwise the vmapped init, measured): a vmapped init of a 3-layer
+        # network was seen to hang in jax 0.10.2 on CPU (evade.experiments.sweep).
         dummy = jnp.zeros((obs_size + action_size,), jnp.float32)
-        return jax.vmap(self.net.init, in_axes=(0, None))(jax.random.split(key, self.n), dummy)
+        inits = [self.net.init(k, dummy) for k in jax.random.split(key, self.n)]
+        return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *inits)
 
     def __call__(self, params, obs, action):
         """(n, batch) Q-values."""

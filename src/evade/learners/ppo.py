@@ -51,6 +51,11 @@ class PPOConfig:
     ent_coef: float = 0.0
     """Entropy bonus; 0 because the log-std is learned and the rate limit already bounds actions."""
     max_grad_norm: float = 0.5
+    bound_coef: float = 0.0
+    """Weight of a penalty on the policy mean outside the action range [-1, 1]:
+    bound_coef * mean(relu(|mean| - 1)^2) (the "bounds loss" of rl_games). The environment clips
+    actions, so a mean beyond the range sees every sample clipped to the same action: the advantages
+    vanish and the policy cannot leave the bang-bang corner (measured: the full pull, docs/training.md)."""
     normalize_obs: bool = True
     """Running mean/std normalisation of observations (stored in checkpoints)."""
     reward_scale: float = 0.01
@@ -59,6 +64,14 @@ class PPOConfig:
     """Initial log-std of the Gaussian policy (std 1: the full rate). Escaping needs hundreds of
     steps of sustained pull; with std 0.61 no variant we measured left the captured plateau within
     0.8M steps, with std 1 the first did (docs/training.md)."""
+    final_log_std: float | None = None
+    """None: the log-std is a learned parameter. A number: the log-std is not learned but annealed
+    linearly from init_log_std to this value over the first `anneal_fraction` of the run, then held.
+    Measured: the learned std stays at 0.3-1 of the full rate, and a mean policy that must survive
+    that much noise keeps a wide margin (~65 m at ~46 m/s) instead of trading it for speed near the
+    30 m cliff (docs/training.md)."""
+    anneal_fraction: float = 1.0
+    """Fraction of total_steps over which the log-std anneals to final_log_std."""
     final_weight: float = 1.0
     """Weight of R_f (eq. 10) in the training reward."""
     pe_weight: float = 0.01
@@ -85,6 +98,10 @@ class PPOConfig:
             raise ValueError(f"ppo.total_steps = {self.total_steps} is less than one batch ({self.batch_size})")
         if self.pv_mode not in PV_MODES:
             raise ValueError(f"ppo.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
+        if self.final_log_std is not None and not isinstance(self.final_log_std, (int, float)):
+            raise ValueError(f"ppo.final_log_std = {self.final_log_std!r} must be a number or None")
+        if not 0.0 < self.anneal_fraction <= 1.0:
+            raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("final_weight", "pe_weight", "pv_weight"):
             if not isinstance(getattr(self, name), (int, float)):
                 raise ValueError(f"ppo.{name} = {getattr(self, name)!r} must be a number")
@@ -196,10 +213,20 @@ class PPO:
         zero = jnp.zeros((), jnp.int32)
         return TrainState(params, self.optimizer(schedule).init(params), norm, env_state, obs, key, zero, zero)
 
-    def policy(self, params, norm: ObsNorm, obs):
+    def policy(self, params, norm: ObsNorm, obs, update=None):
+        """Mean, log-std and value. `update` (updates done) sets an annealed log-std
+        (config.final_log_std); without it, or with a learned log-std, the actor's parameter is used."""
         x = normalize(norm, obs, self.config.normalize_obs)
         mean, log_std = self.actor.apply(params["actor"], x)
+        if update is not None and self.config.final_log_std is not None:
+            log_std = jnp.broadcast_to(self.annealed_log_std(update), log_std.shape)
         return mean, log_std, self.critic.apply(params["critic"], x)
+
+    def annealed_log_std(self, update):
+        """The scheduled log-std after `update` updates (config.final_log_std)."""
+        c = self.config
+        frac = jnp.clip(update * c.batch_size / (c.anneal_fraction * c.total_steps), 0.0, 1.0)
+        return jnp.float32(c.init_log_std) + frac * jnp.float32(c.final_log_std - c.init_log_std)
 
     def rollout(self, ts: TrainState, env_params: EnvParams):
         """rollout_steps steps of every environment under the current policy."""
@@ -210,7 +237,7 @@ class PPO:
         def one(carry, _):
             env_state, obs, key, t = carry
             key, k_act, k_env = jax.random.split(key, 3)
-            mean, log_std, value = self.policy(ts.params, ts.obs_norm, obs)
+            mean, log_std, value = self.policy(ts.params, ts.obs_norm, obs, ts.update)
             action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape, jnp.float32)
             log_prob = gaussian_log_prob(mean, log_std, action)
             t = t + 1
@@ -244,9 +271,9 @@ class PPO:
         _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), traj, reverse=True)
         return adv, adv + traj.value
 
-    def loss(self, params, norm, batch: Transition, adv, targets):
+    def loss(self, params, norm, batch: Transition, adv, targets, update=None):
         c = self.config
-        mean, log_std, value = self.policy(params, norm, batch.obs)
+        mean, log_std, value = self.policy(params, norm, batch.obs, update)
         log_prob = gaussian_log_prob(mean, log_std, batch.action)
         ratio = jnp.exp(log_prob - batch.log_prob)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -255,6 +282,8 @@ class PPO:
         value_loss = 0.5 * jnp.mean((value - targets) ** 2)
         entropy = gaussian_entropy(log_std)
         total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
+        if c.bound_coef:
+            total = total + c.bound_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(mean) - 1.0) ** 2, axis=-1))
         return total, (policy_loss, value_loss, entropy)
 
     def update(self, ts: TrainState, traj: Transition, schedule: Schedule):
@@ -274,7 +303,7 @@ class PPO:
             def minibatch(carry, idx):
                 params, opt_state = carry
                 b, a, tg = jax.tree_util.tree_map(lambda x: x[idx], flat)
-                (loss, aux), grads = grad_fn(params, ts.obs_norm, b, a, tg)
+                (loss, aux), grads = grad_fn(params, ts.obs_norm, b, a, tg, ts.update)
                 updates, opt_state = opt.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), (loss,) + aux
 
