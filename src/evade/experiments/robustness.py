@@ -1,0 +1,381 @@
+"""Robustness of a trained policy (docs/robustness.md): its deterministic policy flown over a seeded
+Monte Carlo sample of engagements drawn from a `randomize.Domain` (initial range, aspect and heading,
+the EFV's altitude and speed, the PFV's navigation ratio N', gravity switch b and response lag, and
+noise on what the agent observes), and over a range x aspect grid with the other factors nominal.
+
+A sample is the randomised environment's own resets (`EscapeEnv(domain=...).reset`) from keys
+`split(fold_in(PRNGKey(seed), SAMPLE_STREAM), n)`, a stream no training run draws from, so a seed is
+held out from every training seed. All engagements of a sample fly in one vmapped, jitted call, each
+in its own `lax.while_loop` to its end (finished ones wait, frozen, for the batch).
+
+Outputs (atomic writes): `robustness.csv` (one row per engagement: what was drawn and the outcome),
+`robustness_summary.{csv,md}`; for the grid `robustness_grid.csv`, `robustness_grid_summary.{csv,md}`
+and `heatmap.png`; for several agents on one sample `robustness_compare.{csv,md}`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import re
+from functools import partial
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evade.engagement import simulate as sim
+from evade.environment import randomize
+from evade.environment.env import EnvParams, EscapeEnv
+from evade.environment.randomize import Domain
+from evade.experiments.evaluation import Agent, evaluate_params, load_agent
+from evade.experiments.tables import atomic_write, write_table
+
+SAMPLE_STREAM = 0x5EED
+"""Folded into the seed's key before the sample's keys are split off (held out from training)."""
+DEFAULT_SAMPLES = 256
+DEFAULT_SEED = 1
+GRID_SHAPE = (11, 13)
+"""Ranges x aspects of the heatmap's grid: every 100 m of 1.5-2.5 km, every 5 deg of -30..30 deg."""
+ESCAPE_RADIUS_M = 30.0  # the capture radius of the scenario page, the heatmap's contour
+
+DRAWN_COLUMNS = ("index", "range_m", "aspect_deg", "heading_deg", "efv_altitude_m", "efv_speed_mps",
+                 "closing_speed_mps", "nav_ratio", "gravity_compensation", "pfv_lag_s", "obs_noise_std")
+"""The engagement's inputs in robustness.csv: the initial range, the EFV's altitude and speed and the
+closing speed are measured on the drawn initial state; aspect and heading are the drawn rotations."""
+COLUMNS = DRAWN_COLUMNS + sim.Outcome._fields
+
+
+class RobustnessError(ValueError):
+    """A robustness study cannot run as asked (a bad sample size or grid, agents that differ in scenario)."""
+
+
+class Engagements(NamedTuple):
+    """A batch of engagements to fly: per engagement its key (observation noise), first observation,
+    randomised-environment state (initial engagement state and episode draw), and the geometry draw
+    (randomize.FIELDS order, radians)."""
+
+    keys: jnp.ndarray
+    obs: jnp.ndarray
+    states: object  # RandomizedEnvState, batched
+    geometry: jnp.ndarray  # (n, 7)
+
+
+def environment(domain: Domain, scenario) -> tuple[EscapeEnv, EnvParams]:
+    env = EscapeEnv(domain=domain)
+    return env, env.default_params(scenario)
+
+
+def sample_keys(seed: int, n: int) -> jnp.ndarray:
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), SAMPLE_STREAM), n)
+
+
+def sample(env: EscapeEnv, params: EnvParams, n: int, seed: int) -> Engagements:
+    """n engagements drawn from the environment's domain: its resets from the sample's keys."""
+    if n < 1:
+        raise RobustnessError(f"--samples {n}: need at least one engagement")
+    keys = sample_keys(seed, n)
+    obs, states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
+    geometry = jax.vmap(randomize.geometry_draw, in_axes=(0, None))(keys, params.randomization)
+    return Engagements(keys, obs, states, geometry)
+
+
+def grid_axes(domain: Domain, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The grid's ranges (m) and aspects (deg), each evenly over the domain's interval."""
+    n_range, n_aspect = shape
+    if n_range < 2 or n_aspect < 2:
+        raise RobustnessError(f"grid {n_range}x{n_aspect}: need at least 2 ranges and 2 aspects")
+    for name in ("range_m", "aspect_deg"):
+        lo, hi = getattr(domain, name)
+        if not hi > lo:
+            raise RobustnessError(f"grid: the domain's {name} ({lo}, {hi}) has no width")
+    return np.linspace(*domain.range_m, n_range), np.linspace(*domain.aspect_deg, n_aspect)
+
+
+def grid(env: EscapeEnv, params: EnvParams, scenario, shape: tuple[int, int] = GRID_SHAPE) -> Engagements:
+    """The range x aspect grid (range-major), every other factor nominal: heading, altitude and speed
+    unchanged, the calibrated pursuer (N', b, no lag) and no observation noise."""
+    ranges_m, aspects_deg = grid_axes(env.domain, shape)
+    d0 = scenario.config.initial.distance_m
+    rr, aa = np.meshgrid(ranges_m, aspects_deg, indexing="ij")
+    n = rr.size
+    geometry = np.zeros((n, len(randomize.FIELDS)))
+    geometry[:, randomize.FIELDS.index("range_delta_m")] = rr.ravel() - d0
+    geometry[:, randomize.FIELDS.index("aspect_deg")] = np.radians(aa.ravel())
+    geometry = jnp.asarray(geometry)
+    keys = sample_keys(0, n)
+    ep = params.engagement
+
+    def one(key, x):
+        eng = randomize.apply_geometry(ep, params.initial, x)
+        return env.start(key, params, eng, randomize.nominal_episode(ep, params.episode))
+
+    obs, states = jax.jit(jax.vmap(one))(keys, geometry)
+    return Engagements(keys, obs, states, geometry)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _fly(learner, env: EscapeEnv, env_params: EnvParams, agent_params, norm, keys, obs, states) -> sim.Outcome:
+    """The deterministic policy through every engagement of the batch, each to its end."""
+
+    def one(key, obs, state):
+        key = jax.random.fold_in(key, 3)  # the first observation's noise came from fold_in(key, 2)
+        eng = state.engagement
+        zero = jnp.zeros((), bool)
+        o0 = sim.outcome(env_params.engagement, eng, jnp.zeros(3), eng.step, zero, zero)
+
+        def body(c):
+            obs, state, _, t = c
+            action = learner.act(agent_params, norm, obs)
+            obs, state, _, _, _, info = env.step(jax.random.fold_in(key, t), state, action, env_params, False)
+            return obs, state, sim.Outcome(**{k: info[k] for k in sim.Outcome._fields}), t + 1
+
+        c = jax.lax.while_loop(lambda c: ~c[1].done, body, (obs, state, o0, jnp.zeros((), jnp.int32)))
+        return c[2]
+
+    return jax.vmap(one)(keys, obs, states)
+
+
+def fly(agent: Agent, env: EscapeEnv, env_params: EnvParams, batch: Engagements) -> dict:
+    """Fly the agent's deterministic policy through the batch: the outcomes as numpy arrays (the keys
+    of `evade simulate --json`). Spread over the host's devices when the batch is large enough."""
+    n = int(batch.keys.shape[0])
+    keys, obs, states = sim.shard_batch((batch.keys, batch.obs, batch.states), n)
+    o = _fly(agent.learner, env, env_params, agent.params, agent.obs_norm, keys, obs, states)
+    return {k: np.asarray(v) for k, v in o._asdict().items()}
+
+
+def drawn(env_params: EnvParams, batch: Engagements) -> dict:
+    """What each engagement of the batch was drawn with (DRAWN_COLUMNS), as numpy arrays."""
+    eng = jax.device_get(batch.states.engagement)
+    draw = jax.device_get(batch.states.episode)
+    rel = np.asarray(eng.r_e) - np.asarray(eng.r_p)
+    w = np.asarray(eng.v_e) - np.asarray(eng.v_p)
+    d = np.linalg.norm(rel, axis=1)
+    x = np.asarray(batch.geometry)
+    return {
+        "index": np.arange(len(d)),
+        "range_m": d,
+        "aspect_deg": np.degrees(x[:, randomize.FIELDS.index("aspect_deg")]),
+        "heading_deg": np.degrees(x[:, randomize.FIELDS.index("heading_deg")]),
+        "efv_altitude_m": np.linalg.norm(np.asarray(eng.r_e), axis=1) - float(env_params.engagement.earth_radius_m),
+        "efv_speed_mps": np.linalg.norm(np.asarray(eng.v_e), axis=1),
+        "closing_speed_mps": -np.sum(rel * w, axis=1) / d,
+        "nav_ratio": np.asarray(draw.nav_ratio),
+        "gravity_compensation": np.asarray(draw.gravity_compensation),
+        "pfv_lag_s": np.asarray(draw.pfv_lag_s),
+        "obs_noise_std": np.asarray(draw.obs_noise_std),
+    }
+
+
+def _cell(v) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return repr(float(v))
+
+
+def write_rows(path: Path, columns: dict) -> Path:
+    """One CSV row per engagement, full precision (repr), atomically."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    n = len(columns["index"])
+    for i in range(n):
+        w.writerow([_cell(columns[c][i]) for c in COLUMNS])
+    return atomic_write(path, buf.getvalue())
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion k/n (95% by default)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+SUMMARY_KEYS = ("engagements", "escapes", "escape_rate", "escape_rate_ci95_low", "escape_rate_ci95_high",
+                "captures", "crashes", "truncated",
+                "residual_velocity_mean_mps", "residual_velocity_median_mps", "residual_velocity_p10_mps",
+                "residual_velocity_p90_mps",
+                "evasion_distance_min_m", "evasion_distance_p10_m", "evasion_distance_median_m",
+                "evasion_distance_p90_m")
+"""Residual velocities are over the escapes only; evasion distances over every engagement."""
+
+
+def summarize(outcomes: dict) -> dict:
+    escaped = np.asarray(outcomes["escaped"], bool)
+    crashed = np.asarray(outcomes["crashed"], bool)
+    n, k = int(escaped.size), int(escaped.sum())
+    v = np.asarray(outcomes["residual_velocity_mps"], float)[escaped]
+    d = np.asarray(outcomes["evasion_distance_m"], float)
+    lo, hi = wilson_interval(k, n)
+    q = (lambda a, p: float(np.percentile(a, p)) if a.size else math.nan)  # noqa: E731
+    return {
+        "engagements": n, "escapes": k, "escape_rate": k / n if n else math.nan,
+        "escape_rate_ci95_low": lo, "escape_rate_ci95_high": hi,
+        "captures": int((~escaped & ~crashed).sum()), "crashes": int(crashed.sum()),
+        "truncated": int(np.asarray(outcomes["truncated"], bool).sum()),
+        "residual_velocity_mean_mps": float(v.mean()) if v.size else math.nan,
+        "residual_velocity_median_mps": q(v, 50), "residual_velocity_p10_mps": q(v, 10),
+        "residual_velocity_p90_mps": q(v, 90),
+        "evasion_distance_min_m": float(d.min()) if d.size else math.nan,
+        "evasion_distance_p10_m": q(d, 10), "evasion_distance_median_m": q(d, 50), "evasion_distance_p90_m": q(d, 90),
+    }
+
+
+def _write_summary(stem: Path, summary: dict, title: str) -> list[Path]:
+    rows = [(k, summary[k]) for k in SUMMARY_KEYS]
+    return list(write_table(stem, ("quantity", "value"), rows, title=title))
+
+
+def _atomic_png(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def plot_heatmap(path: Path, ranges_m: np.ndarray, aspects_deg: np.ndarray, distance_m: np.ndarray,
+                 crashed: np.ndarray, title: str = "") -> Path:
+    """Evasion distance over initial range x aspect (distance_m and crashed of shape (ranges, aspects)),
+    with the 30 m escape contour."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from matplotlib.colors import TwoSlopeNorm
+
+    fig, ax = plt.subplots(figsize=(7, 4.8))
+    # The colour scale turns at 30 m: red captured, green escaped, whatever the grid's extremes.
+    norm = TwoSlopeNorm(vmin=min(float(distance_m.min()), 0.0), vcenter=ESCAPE_RADIUS_M,
+                        vmax=max(float(distance_m.max()), 2.0 * ESCAPE_RADIUS_M))
+    mesh = ax.pcolormesh(ranges_m / 1000.0, aspects_deg, distance_m.T, shading="nearest", cmap="RdYlGn", norm=norm)
+    fig.colorbar(mesh, ax=ax, label="evasion distance (m)")
+    if distance_m.min() < ESCAPE_RADIUS_M < distance_m.max():
+        cs = ax.contour(ranges_m / 1000.0, aspects_deg, distance_m.T, levels=[ESCAPE_RADIUS_M], colors="black",
+                        linewidths=2)
+        ax.clabel(cs, fmt=f"{ESCAPE_RADIUS_M:.0f} m")
+    else:
+        side = "escapes" if distance_m.min() > ESCAPE_RADIUS_M else "is captured"
+        ax.text(0.02, 0.02, f"every cell {side}: no {ESCAPE_RADIUS_M:.0f} m contour", transform=ax.transAxes,
+                fontsize=9, bbox={"facecolor": "white", "alpha": 0.8})
+    if crashed.any():
+        i, j = np.nonzero(crashed)
+        ax.scatter(ranges_m[i] / 1000.0, aspects_deg[j], marker="x", color="red", label="crash")
+        ax.legend(loc="upper right")
+    ax.set_xlabel("initial range (km)")
+    ax.set_ylabel("aspect (deg)")
+    ax.set_title(title or "evasion distance (other factors nominal)")
+    return _atomic_png(fig, path)
+
+
+def _agent(agent: Agent | str | Path) -> Agent:
+    return agent if isinstance(agent, Agent) else load_agent(agent)
+
+
+def robustness(agent: Agent | str | Path, out_dir: Path | None, samples: int = DEFAULT_SAMPLES,
+               seed: int = DEFAULT_SEED, domain: Domain | None = None,
+               log: Callable[[str], None] | None = None) -> dict:
+    """Fly the agent over `samples` engagements drawn from `domain` (the study's default Domain) with
+    `seed`; write robustness.csv and robustness_summary.{csv,md} into out_dir (None: write nothing).
+    Returns {"summary", "rows" (column arrays), "outcomes", "paths"}."""
+    agent = _agent(agent)
+    env, params = environment(domain or Domain(), agent.scenario)
+    batch = sample(env, params, samples, seed)
+    if log:
+        log(f"flying {samples} engagements (seed {seed}) with {agent.path}")
+    outcomes = fly(agent, env, params, batch)
+    columns = {**drawn(params, batch), **outcomes}
+    summary = summarize(outcomes)
+    paths = []
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        paths.append(write_rows(out_dir / "robustness.csv", columns))
+        paths += _write_summary(out_dir / "robustness_summary", summary,
+                                f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
+    return {"summary": summary, "rows": columns, "outcomes": outcomes, "paths": paths}
+
+
+def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tuple[int, int] = GRID_SHAPE,
+                    domain: Domain | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """Fly the agent over the range x aspect grid (other factors nominal); write robustness_grid.csv,
+    robustness_grid_summary.{csv,md} and heatmap.png into out_dir (None: write nothing)."""
+    agent = _agent(agent)
+    env, params = environment(domain or Domain(), agent.scenario)
+    ranges_m, aspects_deg = grid_axes(env.domain, shape)
+    batch = grid(env, params, agent.scenario, shape)
+    if log:
+        log(f"flying the {shape[0]}x{shape[1]} range x aspect grid with {agent.path}")
+    outcomes = fly(agent, env, params, batch)
+    columns = {**drawn(params, batch), **outcomes}
+    summary = summarize(outcomes)
+    paths = []
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        paths.append(write_rows(out_dir / "robustness_grid.csv", columns))
+        paths += _write_summary(out_dir / "robustness_grid_summary", summary,
+                                f"Robustness grid of {agent.path}: {shape[0]} ranges x {shape[1]} aspects")
+        distance = outcomes["evasion_distance_m"].reshape(shape)
+        crashed = outcomes["crashed"].reshape(shape)
+        paths.append(plot_heatmap(out_dir / "heatmap.png", ranges_m, aspects_deg, distance, crashed,
+                                  f"evasion distance, {agent.path.parent.name} (other factors nominal)"))
+    return {"summary": summary, "rows": columns, "outcomes": outcomes, "paths": paths,
+            "ranges_m": ranges_m, "aspects_deg": aspects_deg}
+
+
+COMPARE_KEYS = ("label", "agent", "trained_over", "nominal_escaped", "nominal_evasion_distance_m",
+                "nominal_residual_velocity_mps") + SUMMARY_KEYS
+
+
+def _safe_label(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label) or "agent"
+
+
+def compare_robustness(out_dir: Path, agents: dict[str, str | Path | Agent], samples: int = DEFAULT_SAMPLES,
+                       seed: int = DEFAULT_SEED, domain: Domain | None = None,
+                       log: Callable[[str], None] | None = None) -> dict:
+    """Every agent on the same held-out sample (`seed`; pick one that no agent trained with): writes
+    robustness_compare.{csv,md} (escape rate and residual-velocity statistics per agent, and its
+    outcome on the nominal engagement) and each agent's rows in out_dir/<label>/robustness.csv."""
+    if not agents:
+        raise RobustnessError("compare: no agents given")
+    loaded = {label: _agent(a) for label, a in agents.items()}
+    scenarios = {label: a.scenario.config for label, a in loaded.items()}
+    first = next(iter(scenarios.values()))
+    differ = [label for label, cfg in scenarios.items() if cfg != first]
+    if differ:
+        raise RobustnessError(f"compare: agents {', '.join(differ)} were trained on another scenario than "
+                              f"{next(iter(scenarios))}; one sample cannot serve them all")
+    out_dir = Path(out_dir)
+    results, table = {}, []
+    for label, agent in loaded.items():
+        r = robustness(agent, out_dir / _safe_label(label), samples, seed, domain, log)
+        nominal = evaluate_params(agent.learner, agent.scenario, agent.params, agent.obs_norm)
+        s = r["summary"]
+        row = {"label": label, "agent": str(agent.path),
+               "trained_over": "nominal" if agent.domain is None else "domain",
+               "nominal_escaped": nominal["escaped"], "nominal_evasion_distance_m": nominal["evasion_distance_m"],
+               "nominal_residual_velocity_mps": nominal["residual_velocity_mps"], **s}
+        results[label] = {**r, "nominal": nominal, "row": row}
+        table.append(row)
+        if log:
+            log(f"[{label}] escape rate {s['escape_rate']:.3f} ({s['escapes']}/{s['engagements']}), "
+                f"residual median {s['residual_velocity_median_mps']:.2f} m/s")
+    paths = list(write_table(out_dir / "robustness_compare", COMPARE_KEYS, [[r[k] for k in COMPARE_KEYS] for r in table],
+                             title=f"Robustness: {len(table)} agents on the same {samples} engagements (seed {seed})"))
+    return {"rows": table, "results": results, "paths": paths}
