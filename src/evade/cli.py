@@ -100,15 +100,49 @@ def cmd_train_ppo(args) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from err
     scenario = _load_scenario(args.scenario)
+    try:
+        env = _randomized_env(Path(args.out), args.randomize, args.resume)
+    except CheckpointError as err:
+        raise UsageError(str(err)) from err
     _log(f"evade train ppo: arch {arch}, lr0 {args.lr0}, k {args.k}, {config.total_steps:,} steps "
-         f"({config.num_updates} updates of {config.batch_size}), seed {args.seed} -> {args.out}")
+         f"({config.num_updates} updates of {config.batch_size}), seed {args.seed}"
+         f"{', randomised (docs/robustness.md)' if args.randomize else ''} -> {args.out}")
     try:
         result = train_ppo(Path(args.out), scenario, config, args.lr0, args.k, args.seed, resume=args.resume,
-                           checkpoint_every=args.checkpoint_every)
+                           checkpoint_every=args.checkpoint_every, env=env)
     except (RunError, CheckpointError) as err:
         raise UsageError(str(err)) from err
     _log(f"done: {result['updates']} updates, {result['episodes']} episodes; checkpoint in {args.out}")
     return 0
+
+
+def _randomized_env(out: Path, randomize: bool, resume: bool):
+    """`train ppo --randomize`: the environment over the robustness Domain (None without the flag),
+    recorded beside the run's checkpoint (randomization.json) so that loading and resuming rebuild it;
+    a resume must agree with how the run was started."""
+    from evade.environment.env import EscapeEnv
+    from evade.environment.randomize import Domain
+    from evade.experiments.evaluation import DOMAIN_FILENAME, run_domain, write_run_domain
+    from evade.learners.checkpoint import FILENAME, CheckpointError
+
+    domain = Domain() if randomize else None
+    recorded = run_domain(out)
+    started = (out / FILENAME).exists()
+    if started:
+        if resume and recorded != domain:
+            how = "without --randomize" if recorded is None else "with --randomize"
+            if recorded is not None and domain is not None:
+                how = "over another randomisation domain (its randomization.json)"
+            raise CheckpointError(f"{out} was trained {how}; resume it the way it was started")
+        return None if domain is None else EscapeEnv(domain=domain)
+    others = [p for p in out.iterdir() if p.name != DOMAIN_FILENAME] if out.is_dir() else []
+    if resume and others:
+        return None if domain is None else EscapeEnv(domain=domain)  # train_run refuses it, by name
+    if domain is None:
+        (out / DOMAIN_FILENAME).unlink(missing_ok=True)  # left by a randomised start that never checkpointed
+        return None
+    write_run_domain(out, domain)
+    return EscapeEnv(domain=domain)
 
 
 OFFPOLICY_LR0 = {"sac": 3e-4, "ddpg": 1e-3}
@@ -217,6 +251,91 @@ def cmd_evaluate(args) -> int:
         for path in figures.plot_engagement(agent.scenario, traj, Path(args.plot), "agent", f"agent {agent.path.parent.name}"):
             _log(f"wrote {path}")
     _print_outcome(traj.outcome, args.json, "agent outcome (deterministic policy)")
+    return 0
+
+
+def _agent_specs(items: list[str]) -> dict[str, str]:
+    """--agent PATH (one agent) or LABEL=PATH (repeatable: agents compared on one sample)."""
+    if len(items) == 1 and "=" not in items[0]:
+        return {Path(items[0]).name or items[0]: items[0]}
+    specs = {}
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not sep or not label.strip() or not path:
+            raise ValueError(f"--agent {item!r}: with several agents each is LABEL=PATH, e.g. paper=runs/c13-s0")
+        if label.strip() in specs:
+            raise ValueError(f"--agent: the label {label.strip()!r} is given twice")
+        specs[label.strip()] = path
+    return specs
+
+
+def _grid_shape(text: str) -> tuple[int, int]:
+    try:
+        n_range, n_aspect = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--grid-shape {text!r}: expected RANGESxASPECTS, e.g. 11x13") from None
+    if n_range < 2 or n_aspect < 2:
+        raise ValueError(f"--grid-shape {text!r}: need at least 2 ranges and 2 aspects")
+    return n_range, n_aspect
+
+
+def _json_safe(v):
+    if isinstance(v, float) and v != v:
+        return None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    return v
+
+
+def cmd_robustness(args) -> int:
+    """`evade robustness`: a trained policy over a Monte Carlo sample of engagements, or over the range x
+    aspect grid (docs/robustness.md)."""
+    from evade.experiments import robustness as rb
+    from evade.learners.checkpoint import CheckpointError
+
+    try:
+        specs = _agent_specs(args.agent)
+        samples = rb.DEFAULT_SAMPLES if args.samples is None else args.samples
+        if samples < 1:
+            raise ValueError(f"--samples {samples} must be >= 1")
+        shape = _grid_shape(args.grid_shape)
+        if args.grid and len(specs) > 1:
+            raise ValueError("--grid flies one agent; compare agents on a sample (--samples)")
+        for label, path in specs.items():
+            if not Path(path).exists():
+                raise ValueError(f"--agent {path}: no such run directory or checkpoint file")
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    out = Path(args.out)
+    try:
+        if len(specs) > 1:
+            _log(f"evade robustness: {len(specs)} agents on {samples} engagements (seed {args.seed}) -> {out}")
+            result = rb.compare_robustness(out, specs, samples, args.seed, log=_log)
+            report = {"agents": [_json_safe(r) for r in result["rows"]]}
+        elif args.grid:
+            (path,) = specs.values()
+            _log(f"evade robustness: {path}, {shape[0]}x{shape[1]} range x aspect grid -> {out}")
+            result = rb.robustness_grid(path, out, shape, log=_log)
+            report = {"agent": path, "grid": list(shape), "summary": _json_safe(result["summary"])}
+        else:
+            (path,) = specs.values()
+            _log(f"evade robustness: {path}, {samples} engagements (seed {args.seed}) -> {out}")
+            result = rb.robustness(path, out, samples, args.seed, log=_log)
+            report = {"agent": path, "samples": samples, "seed": args.seed, "summary": _json_safe(result["summary"])}
+    except (rb.RobustnessError, CheckpointError) as err:
+        raise UsageError(str(err)) from err
+    for p in result["paths"]:
+        _log(f"wrote {p}")
+    report["files"] = [str(p) for p in result["paths"]]
+    if args.json:
+        print(json.dumps(report))
+    elif "summary" in report:
+        _print_outcome(result["summary"], False, "robustness (deterministic policy)")
+    else:
+        for row in result["rows"]:
+            _print_outcome({k: row[k] for k in ("escape_rate", "escapes", "engagements", "residual_velocity_median_mps",
+                                                "residual_velocity_p10_mps", "residual_velocity_p90_mps",
+                                                "nominal_residual_velocity_mps")}, False, f"robustness of {row['label']}")
     return 0
 
 
@@ -435,6 +554,9 @@ def build_parser() -> argparse.ArgumentParser:
     ppo.add_argument("--scenario", metavar="FILE.toml", help="scenario config (default: the scenario page's)")
     ppo.add_argument("--out", required=True, metavar="DIR", help="run directory")
     ppo.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    ppo.add_argument("--randomize", action="store_true",
+                     help="train over the robustness distribution of engagements (range, aspect, heading, the "
+                          "EFV's altitude and speed, the PFV's N', b and lag, observation noise; docs/robustness.md)")
     _add_ppo_tuning(ppo)
     ppo.set_defaults(func=cmd_train_ppo)
 
@@ -545,6 +667,22 @@ def build_parser() -> argparse.ArgumentParser:
     opt.add_argument("--out", metavar="DIR",
                      help="also write the tables (optimum, classical baselines), schedules and figures there")
     opt.set_defaults(func=cmd_optimize)
+
+    rob = sub.add_parser("robustness", help="a trained policy over a Monte Carlo sample of engagements, or a "
+                                            "range x aspect grid (docs/robustness.md)")
+    rob.add_argument("--agent", required=True, action="append", metavar="PATH",
+                     help="a run's --out directory or checkpoint file; repeat as LABEL=PATH to compare agents on one "
+                          "sample (robustness_compare.csv/md)")
+    what = rob.add_mutually_exclusive_group()
+    what.add_argument("--samples", type=int, metavar="N", help="engagements in the Monte Carlo sample (default 256)")
+    what.add_argument("--grid", action="store_true",
+                      help="fly the range x aspect grid instead, other factors nominal (heatmap.png)")
+    rob.add_argument("--grid-shape", default="11x13", metavar="RxA", help="ranges x aspects of --grid (default 11x13)")
+    rob.add_argument("--seed", type=int, default=1,
+                     help="seed of the sample (default 1; its stream is one no training run draws from)")
+    rob.add_argument("--out", default="robustness", metavar="DIR", help="output folder (default: robustness/)")
+    rob.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
+    rob.set_defaults(func=cmd_robustness)
 
     exp = sub.add_parser("export", help="write a trained agent's actor alone, as ONNX or NumPy .npz")
     exp.add_argument("--agent", required=True, metavar="PATH", help="a run's --out directory or its checkpoint file")
