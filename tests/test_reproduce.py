@@ -25,10 +25,12 @@ def expected_files(b: dict) -> list[str]:
     files += [f"{s}.{e}" for s in ("initial_state", "calibration", "engagements") for e in ("csv", "md")]
     files += [f"ppo_sweep/{f}" for f in ("table5.csv", "table5.md", "members.csv", "best.json", "training_curves.png")]
     files += [f"ppo_sweep/runs/c{i:02d}-s{s}/{f}" for i in b["ppo"]["configs"] for s in range(b["ppo"]["seeds"])
-              for f in ("run.json", "checkpoint.msgpack", "episodes.csv")]
+              for f in ("run.json", "checkpoint.msgpack", "episodes.csv", "evaluations.csv", "best.msgpack")]
     files += [f"baselines/{f}" for f in ("comparison.csv", "comparison.md", "fig9.png")]
     files += [f"es/{f}" for f in ("record.csv", "record.md", "evolution.png", "commands.png", "refine.json",
                                    "checkpoint.msgpack")]
+    files += [f"optimum/{f}" for f in ("optimum.csv", "optimum.md", "baselines.csv", "baselines.md",
+                                        "schedules/optimum.json", "figures/optimum_distance.png")]
     files += [f"stages/{s}.json" for s in STAGES[:-1]]
     return files
 
@@ -61,6 +63,17 @@ def test_smoke_preset_writes_every_expected_file(smoke):
     assert "| 1 | 8-64-64-2 | relu | 2 | 0.001 |" in report and "0.8194 | 67.2922 | no |" in report  # paper beside ours
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len([ln for ln in report.splitlines() if ln.startswith("![")])
+    # Beyond the paper: the classical baselines are in the report; the smoke preset's optimiser budget
+    # is too small to beat them, which the report says instead of drawing gaps to a false optimum.
+    assert "Classical evasion baselines" in report and "latest_pull_up" in report
+    opt = summary["stages"]["optimum"]["headline"]
+    with open(out / "optimum" / "baselines.csv") as f:
+        best_baseline = max(float(r["residual_velocity_mps"]) for r in csv.DictReader(f) if r["escaped"] == "True")
+    if best_baseline > opt["optimum"]["residual_velocity_mps"]:
+        assert "too small" in opt["note"] and opt["note"] in report
+        assert not (out / "optimum" / "gap_to_optimum.md").exists()
+    else:
+        assert "Learned agents against the optimal open-loop escape" in report
     for name, rec in summary["stages"].items():  # stages that did not run show no numbers
         if rec["status"] != "done":
             assert rec["status"].startswith("not run") and "headline" not in rec

@@ -296,18 +296,21 @@ def write_optimum(scenario: Scenario, out_dir: Path, opt: Optimum, config: Optim
 
 
 def run_optimum_stage(scenario: Scenario, out_dir: Path, config: OptimizeConfig = OptimizeConfig(),
-                      log: Callable[[str], None] | None = None, optimum: Optimum | None = None) -> dict:
+                      log: Callable[[str], None] | None = None, optimum: Optimum | None = None,
+                      strict: bool = True) -> dict:
     """Parts 1 and 2 into out_dir: optimum.md, baselines.md, schedules/*.json, figures/optimum_*.png
-    (`optimum`: one already found, else `find_optimum` runs). Raises OptimumError if a baseline beats
-    the optimum. Returns {"optimum": outcome, "baselines": {name: outcome}, "paths": [the .md and .png
+    (`optimum`: one already found, else `find_optimum` runs). A baseline that beats the optimum means
+    the optimiser stopped short: with `strict` that raises OptimumError; without (a reduced budget),
+    the baseline table is written without gaps and the names are returned under "beaten". Returns
+    {"optimum": outcome, "baselines": {name: outcome}, "beaten": [names], "paths": [the .md and .png
     files, relative to out_dir]}, JSON-ready."""
     out_dir = Path(out_dir)
     opt = optimum if optimum is not None else find_optimum(scenario, config, log)
     paths = write_optimum(scenario, out_dir, opt, config)
     baselines = classical_baselines(scenario, log)
     beaten = bound_violations(opt.outcome, {b.name: b.outcome for b in baselines})
-    if beaten:
+    if beaten and strict:
         raise OptimumError(f"classical baseline(s) {', '.join(beaten)} beat the optimum: rerun with more starts")
-    paths.insert(1, write_baseline_table(out_dir, baselines, opt.outcome))
-    return {"optimum": opt.outcome, "baselines": {b.name: b.outcome for b in baselines},
+    paths.insert(1, write_baseline_table(out_dir, baselines, None if beaten else opt.outcome))
+    return {"optimum": opt.outcome, "baselines": {b.name: b.outcome for b in baselines}, "beaten": beaten,
             "paths": [str(Path(p).relative_to(out_dir)) for p in paths]}

@@ -229,13 +229,13 @@ def _stage_optimum(scenario: Scenario, out: Path, b: dict, log) -> dict:
     from evade.experiments.evaluation import fly_agent, load_agent
     from evade.experiments.optimum import bound_violations, run_optimum_stage, write_gap_table
 
-    stage = run_optimum_stage(scenario, out / "optimum", optimize_config(b), log)
+    stage = run_optimum_stage(scenario, out / "optimum", optimize_config(b), log, strict=False)
     agents = {name: fly_agent(load_agent(path)).outcome for name, path in _learned_agents(out).items()}
     head = {"optimum": {k: stage["optimum"][k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped")},
             "agents": {n: {k: a[k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped")}
                        for n, a in agents.items()}}
     paths = [f"optimum/{p}" for p in stage["paths"]]
-    beaten = bound_violations(stage["optimum"], agents)
+    beaten = stage["beaten"] + bound_violations(stage["optimum"], agents)
     if beaten:
         # The reduced budgets (smoke, quick) can stop short of the optimum; say so rather than fail.
         head["note"] = (f"{', '.join(beaten)} beat this optimum: the optimiser's budget (optimum.*) was too small "
@@ -365,6 +365,9 @@ def _report_markdown(out: Path, summary: dict) -> str:
     for name, rec in summary["stages"].items():
         if rec.get("status") != "done":
             continue
+        note = rec.get("headline", {}).get("note")
+        if note:
+            lines += [f"**Note ({name}):** {note}", ""]
         for title, paths in rec.get("sections", []):
             lines += [f"## {title}", ""]
             for rel in paths:
