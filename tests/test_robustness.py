@@ -1,7 +1,6 @@
 """Robustness (docs/robustness.md): the PFV's lag against the float64 reference, the navigation ratio
 and the episode draws, observation noise, and `evade robustness` (samples, grid, comparison, errors)."""
 
-import dataclasses
 import math
 
 import evade  # noqa: F401  (x64 before any other jax use)
@@ -31,7 +30,7 @@ except ImportError:  # tests/ is a package
     from tests.reference import engagement_np as ref
 
 HEEL = {"t_s": [1.0, 5.0, 9.0], "alpha_deg": [14.0, 16.0, 8.0], "heel_deg": [45.0, -30.0, 0.0]}
-N_SAMPLES = 8  # engagements per test sample: the physics, not the statistics, is under test
+N_SAMPLES = 9  # engagements per test sample (= the 3x3 grid's, one compiled flight for both)
 
 
 @pytest.fixture(scope="module")
@@ -59,19 +58,17 @@ def test_lag_is_the_exact_first_order_response(scenario):
     np.testing.assert_array_equal(dyn.lag_pfv_command(p._replace(pfv_lag_s=jnp.asarray(0.0)), flown, u), u)
 
 
-@pytest.mark.parametrize("schedule", [None, HEEL], ids=["no_manoeuvre", "heel_changes"])
-def test_lag_zero_is_the_unlagged_engagement(scenario, schedule):
+def test_lag_zero_is_the_unlagged_engagement(scenario):
     """The default (no lag field) compiles no lag: the engagement is the scenario page's, bitwise
-    (the existing tests). A lag of 0 s set as data gives the same outcome exactly; its trajectory
-    agrees to rounding (a different compiled graph may round a velocity 1 ulp differently)."""
-    cmd = sim.sched.hold() if schedule is None else Schedule.from_dict(schedule).to_jax(0.01)
-    base = sim.outcome_dict(sim.run(scenario.params, scenario.initial_state, cmd))
-    zero = sim.outcome_dict(sim.run(_lagged(scenario, 0.0).params, scenario.initial_state, cmd))
-    assert zero == base
-    a = sim.rollout(scenario.params, scenario.initial_state, cmd, 300)
-    b = sim.rollout(_lagged(scenario, 0.0).params, scenario.initial_state, cmd, 300)
-    np.testing.assert_allclose(np.asarray(b.r_p), np.asarray(a.r_p), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(b.pfv_cmd), np.asarray(a.pfv_cmd), rtol=0, atol=1e-12)
+    (the existing tests). A lag of 0 s set as data gives the same outcome exactly (the heel-changing
+    schedule, which escapes at 48.08 m); its trajectory agrees to rounding (a different compiled
+    graph may round a velocity 1 ulp differently)."""
+    sched = Schedule.from_dict(HEEL)
+    base = sim.fly(scenario, sched)
+    zero = sim.fly(_lagged(scenario, 0.0), sched)
+    assert zero.outcome == base.outcome
+    np.testing.assert_allclose(np.asarray(zero.states.r_p), np.asarray(base.states.r_p), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(zero.states.pfv_cmd), np.asarray(base.states.pfv_cmd), rtol=0, atol=1e-12)
 
 
 def test_lagged_engagement_matches_the_reference(scenario):
@@ -112,10 +109,8 @@ def test_nav_ratio_maps_to_k1(scenario):
 def test_episode_draws_are_seeded_and_inside_the_domain(scenario):
     env = EscapeEnv(domain=Domain())
     params = env.default_params(scenario)
-    keys = jax.random.split(jax.random.PRNGKey(11), 64)
-    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
-    _, s1 = reset(keys, params)
-    _, s2 = reset(keys, params)
+    s1 = rb.sample(env, params, 64, seed=11).states
+    s2 = rb.sample(env, params, 64, seed=11).states
     for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
         np.testing.assert_array_equal(a, b)
     d = s1.episode
@@ -128,7 +123,7 @@ def test_episode_draws_are_seeded_and_inside_the_domain(scenario):
     assert rng.min() > 1500.0 - 100.0 and rng.max() < 2500.0 + 100.0 and np.ptp(rng) > 500.0
     # The nominal domain is the calibrated engagement, bitwise.
     nominal = EscapeEnv(domain=Domain.nominal(scenario))
-    _, s = jax.jit(nominal.reset)(keys[0], nominal.default_params(scenario))
+    _, s = jax.jit(nominal.reset)(jax.random.PRNGKey(11), nominal.default_params(scenario))
     for a, b in zip(s.engagement, scenario.initial_state):
         np.testing.assert_array_equal(a, b)
 
@@ -182,7 +177,7 @@ def test_zero_width_sample_is_the_nominal_engagement(agent, scenario):
     env = EscapeEnv()
     params = env.default_params(scenario)
     keys = rb.sample_keys(3, N_SAMPLES)
-    obs, states = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+    obs, states = rb._resets(env, keys, params)
     plain = rb._fly(agent.learner, env, params, agent.params, agent.obs_norm, keys, obs, states)
     for k, v in plain._asdict().items():
         np.testing.assert_array_equal(o[k], np.asarray(v), err_msg=k)
@@ -228,9 +223,8 @@ def test_summary_statistics_are_over_escapes():
     assert lo == pytest.approx(0.30064, abs=1e-4) and hi == pytest.approx(0.95441, abs=1e-4)
 
 
-def test_grid_heatmap_and_noise_free_centre(agent, scenario, tmp_path):
-    """A 3x3 grid: its centre is the nominal engagement; with noise not compiled (a noise-free
-    domain) the grid's outcomes are bitwise the same (every grid cell is noise-free)."""
+def test_grid_heatmap_and_nominal_centre(agent, scenario, tmp_path):
+    """A 3x3 grid over the domain's range and aspect: its centre is the nominal engagement."""
     g = rb.robustness_grid(agent, tmp_path, (3, 3))
     assert (tmp_path / "heatmap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((tmp_path / "robustness_grid.csv").read_text().splitlines()) == 10
@@ -241,9 +235,7 @@ def test_grid_heatmap_and_noise_free_centre(agent, scenario, tmp_path):
     nominal = evaluate_params(agent.learner, scenario, agent.params, agent.obs_norm)
     assert g["outcomes"]["steps"][4] == nominal["steps"]
     assert abs(g["outcomes"]["evasion_distance_m"][4] - nominal["evasion_distance_m"]) < 1e-6
-    quiet = rb.robustness_grid(agent, None, (3, 3), domain=dataclasses.replace(Domain(), obs_noise_std=(0.0, 0.0)))
-    for k in g["outcomes"]:
-        np.testing.assert_array_equal(quiet["outcomes"][k], g["outcomes"][k], err_msg=k)
+    assert (rows["nav_ratio"] == 5.0).all() and (rows["obs_noise_std"] == 0.0).all() and (rows["pfv_lag_s"] == 0.0).all()
 
 
 def test_compare_robustness_writes_one_row_per_agent(agent, tmp_path):

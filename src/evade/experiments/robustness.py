@@ -74,12 +74,28 @@ def sample_keys(seed: int, n: int) -> jnp.ndarray:
     return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), SAMPLE_STREAM), n)
 
 
+@partial(jax.jit, static_argnums=0)
+def _resets(env: EscapeEnv, keys, params: EnvParams):
+    return jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+
+@partial(jax.jit, static_argnums=0)
+def _grid_starts(env: EscapeEnv, keys, geometry, params: EnvParams):
+    ep = params.engagement
+
+    def one(key, x):
+        eng = randomize.apply_geometry(ep, params.initial, x)
+        return env.start(key, params, eng, randomize.nominal_episode(ep, params.episode))
+
+    return jax.vmap(one)(keys, geometry)
+
+
 def sample(env: EscapeEnv, params: EnvParams, n: int, seed: int) -> Engagements:
     """n engagements drawn from the environment's domain: its resets from the sample's keys."""
     if n < 1:
         raise RobustnessError(f"--samples {n}: need at least one engagement")
     keys = sample_keys(seed, n)
-    obs, states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
+    obs, states = _resets(env, keys, params)
     geometry = jax.vmap(randomize.geometry_draw, in_axes=(0, None))(keys, params.randomization)
     return Engagements(keys, obs, states, geometry)
 
@@ -108,13 +124,7 @@ def grid(env: EscapeEnv, params: EnvParams, scenario, shape: tuple[int, int] = G
     geometry[:, randomize.FIELDS.index("aspect_deg")] = np.radians(aa.ravel())
     geometry = jnp.asarray(geometry)
     keys = sample_keys(0, n)
-    ep = params.engagement
-
-    def one(key, x):
-        eng = randomize.apply_geometry(ep, params.initial, x)
-        return env.start(key, params, eng, randomize.nominal_episode(ep, params.episode))
-
-    obs, states = jax.jit(jax.vmap(one))(keys, geometry)
+    obs, states = _grid_starts(env, keys, geometry, params)
     return Engagements(keys, obs, states, geometry)
 
 
