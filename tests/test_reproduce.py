@@ -31,6 +31,9 @@ def expected_files(b: dict) -> list[str]:
                                    "checkpoint.msgpack")]
     files += [f"optimum/{f}" for f in ("optimum.csv", "optimum.md", "baselines.csv", "baselines.md",
                                         "schedules/optimum.json", "figures/optimum_distance.png")]
+    files += [f"robustness/{f}" for f in ("robustness_compare.csv", "robustness_compare.md",
+                                           "randomized/checkpoint.msgpack", "randomized/randomization.json",
+                                           "grid_ppo_randomised/heatmap.png")]
     files += [f"stages/{s}.json" for s in STAGES[:-1]]
     return files
 
@@ -74,6 +77,15 @@ def test_smoke_preset_writes_every_expected_file(smoke):
         assert not (out / "optimum" / "gap_to_optimum.md").exists()
     else:
         assert "Learned agents against the optimal open-loop escape" in report
+    # Robustness: every agent flew the same held-out sample; the randomised agent is one of them.
+    with open(out / "robustness" / "robustness_compare.csv") as f:
+        rob = list(csv.DictReader(f))
+    assert "PPO randomised" in [r["label"] for r in rob] and len(rob) >= 2
+    for r in rob:
+        assert int(r["engagements"]) == PRESETS["smoke"]["robustness"]["samples"]
+        assert float(r["escape_rate"]) == pytest.approx(int(r["escapes"]) / int(r["engagements"]))
+    assert len(list((out / "robustness").glob("grid_*/heatmap.png"))) == 2
+    assert "Robustness: " in report
     for name, rec in summary["stages"].items():  # stages that did not run show no numbers
         if rec["status"] != "done":
             assert rec["status"].startswith("not run") and "headline" not in rec

@@ -29,7 +29,7 @@ import evade
 from evade.engagement.scenario import Scenario
 from evade.experiments import engagements, tables
 
-STAGES = ("calibration", "baseline", "ppo_sweep", "sac_ddpg", "es_refinement", "optimum", "report")
+STAGES = ("calibration", "baseline", "ppo_sweep", "sac_ddpg", "es_refinement", "optimum", "robustness", "report")
 
 PRESETS: dict[str, dict] = {
     "smoke": {
@@ -39,14 +39,16 @@ PRESETS: dict[str, dict] = {
         "es": {"setups": [], "generations": 3, "candidates": 8, "sigma": 0.01},
         "optimum": {"starts": 2, "block_steps": [100], "iterations": [4], "learning_rate": [0.08],
                     "polish_rounds": 1},
+        "robustness": {"steps": 16384, "num_envs": 16, "samples": 32, "grid": [3, 3]},
     },
     "quick": {
         "ppo": {"configs": [1, 7, 13, 19], "steps": 2_000_000, "seeds": 2, "num_envs": 64, "rollout_steps": 64,
                 "checkpoint_every": 10},
         "baselines": {"algos": ["sac", "ddpg"], "steps": 200_000},
         "es": {"setups": [], "generations": 50, "candidates": 50, "sigma": 0.01},
-        "optimum": {"starts": 8, "block_steps": [100, 25, 5], "iterations": [120, 80, 40],
-                    "learning_rate": [0.08, 0.04, 0.02], "polish_rounds": 10},
+        "optimum": {"starts": 4, "block_steps": [100, 25], "iterations": [100, 60],
+                    "learning_rate": [0.08, 0.04], "polish_rounds": 5},
+        "robustness": {"steps": 1_000_000, "num_envs": 64, "samples": 256, "grid": [11, 13]},
     },
     "paper": {
         "ppo": {"configs": list(range(1, 25)), "steps": 3_500_000, "seeds": 1, "num_envs": 64, "rollout_steps": 64,
@@ -55,6 +57,7 @@ PRESETS: dict[str, dict] = {
         "es": {"setups": list(range(1, 13)), "generations": 200, "candidates": 200, "sigma": 0.01},
         "optimum": {"starts": 32, "block_steps": [100, 25, 5, 1], "iterations": [120, 80, 60, 60],
                     "learning_rate": [0.08, 0.04, 0.02, 0.01], "polish_rounds": 20},
+        "robustness": {"steps": 3_500_000, "num_envs": 64, "samples": 1024, "grid": [11, 13]},
     },
 }
 """Budgets of each preset. smoke: at most 3 minutes (the tests run it); quick (the default): at most
@@ -62,7 +65,8 @@ PRESETS: dict[str, dict] = {
 Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
 sigma. optimum: `evade optimize`'s settings (evade.engagement.optimize.OptimizeConfig; the paper
 preset's are its defaults, the others a coarser grid and fewer starts, so their optimum is a lower
-bound on the true one)."""
+bound on the true one). robustness: the randomised PPO agent's training budget (64x64, lr0 1e-3, k 2,
+the robustness Domain), the held-out sample's size and the range x aspect grid of the heatmaps."""
 
 
 class ReproduceError(ValueError):
@@ -247,7 +251,50 @@ def _stage_optimum(scenario: Scenario, out: Path, b: dict, log) -> dict:
                                             "to the optimum", paths)]}
 
 
-STAGE_DIRS = {"ppo_sweep": "ppo_sweep", "sac_ddpg": "baselines", "es_refinement": "es", "optimum": "optimum"}
+def _stage_robustness(scenario: Scenario, out: Path, b: dict, log) -> dict:
+    """Beyond the paper: a PPO agent trained over the robustness Domain (`evade train ppo
+    --randomize`) against the paper-style agents on one held-out sample, and heatmaps of evasion
+    distance over range x aspect (evade.experiments.robustness, docs/robustness.md)."""
+    from evade.environment.env import EscapeEnv
+    from evade.environment.randomize import Domain
+    from evade.experiments.evaluation import write_run_domain
+    from evade.experiments.robustness import compare_robustness, robustness_grid
+    from evade.experiments.training import train_ppo
+    from evade.learners import checkpoint as ckpt
+    from evade.learners.ppo import PPOConfig
+
+    r = b["robustness"]
+    rdir = out / "robustness"
+    run = rdir / "randomized"
+    domain = Domain()
+    resume = (run / ckpt.FILENAME).exists()
+    if not resume:  # nothing to keep: a kill before the first checkpoint left at most run.json
+        shutil.rmtree(run, ignore_errors=True)
+        run.mkdir(parents=True)
+        write_run_domain(run, domain)
+    config = PPOConfig(arch=(64, 64), total_steps=r["steps"], num_envs=r["num_envs"])
+    log(f"      training a randomised PPO agent (64x64, {r['steps']:,} steps) -> {run}")
+    train_ppo(run, scenario, config, 1e-3, 2.0, 0, resume=resume, env=EscapeEnv(domain=domain))
+    agents = {name: path for name, path in _learned_agents(out).items() if name in ("PPO (sweep best)", "ES-enhanced PPO")}
+    if not agents:  # no PPO agent escaped (e.g. the smoke preset): the first member stands in
+        agents["PPO (first member)"] = out / "ppo_sweep" / "runs" / f"c{min(b['ppo']['configs']):02d}-s0"
+    agents["PPO randomised"] = run
+    result = compare_robustness(rdir, agents, samples=r["samples"], domain=domain, log=log)
+    shape = tuple(r["grid"])
+    figs = []
+    for label in (next(iter(agents)), "PPO randomised"):
+        sub = rdir / ("grid_" + re.sub(r"[^A-Za-z0-9]+", "_", label).strip("_").lower())
+        robustness_grid(agents[label], sub, shape, domain)
+        figs.append(str((sub / "heatmap.png").relative_to(out)))
+    head = {row["label"]: {k: row[k] for k in ("escape_rate", "residual_velocity_median_mps")}
+            for row in result["rows"]}
+    return {"headline": head, "sections": [("Beyond the paper: robustness on held-out engagements "
+                                            "(paper-style agents against a randomised one)",
+                                            ["robustness/robustness_compare.md"] + figs)]}
+
+
+STAGE_DIRS = {"ppo_sweep": "ppo_sweep", "sac_ddpg": "baselines", "es_refinement": "es", "optimum": "optimum",
+              "robustness": "robustness"}
 """The folder each learning stage writes (removed by --force STAGE)."""
 
 STAGE_FUNCS: dict[str, Callable | None] = {
@@ -257,6 +304,7 @@ STAGE_FUNCS: dict[str, Callable | None] = {
     "sac_ddpg": _stage_sac_ddpg,
     "es_refinement": _stage_es,
     "optimum": _stage_optimum,
+    "robustness": _stage_robustness,
 }
 """None: the stage is not built yet (reported as not run)."""
 
