@@ -173,3 +173,28 @@ def test_cli_optimize(tmp_path, capsys, optima):
     assert set(got) == set(sim.Outcome._fields) and got["escaped"]
     assert main(["optimize", "--starts", "0"]) == 2
     assert main(["optimize", "--iterations", "1,2"]) == 2
+
+
+def test_a_warm_start_is_never_lost_and_makes_seeds_agree(scenario):
+    """A flight's commands as a warm start (here the best optimum found, docs/results/optimum): its
+    per-step rates replay it exactly through the optimiser's own flight, and the answer is at least
+    as good, whatever the seed of the other starts."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "results" / "optimum" / "optimum_schedule.json"
+    cfg = scenario.config
+    flight = sim.fly(scenario, Schedule.from_json(path, cfg.efv.alpha_limit_deg, cfg.efv.heel_limit_deg))
+    v0 = flight.outcome["residual_velocity_mps"]
+    assert flight.outcome["escaped"] and v0 > 69.0
+    rates = optimum.warm_start_rates(scenario, flight, REDUCED.horizon_steps)
+    replay = opt.fly_rates(scenario.params, scenario.initial_state, rates, REDUCED.segment_steps)
+    assert abs(float(replay.residual_velocity_mps) - v0) < 1e-9
+    assert abs(float(replay.evasion_distance_m) - flight.outcome["evasion_distance_m"]) < 1e-9
+    short = dataclasses.replace(REDUCED, iterations=(2, 2), polish_rounds=1)
+    found = [optimum.find_optimum(scenario, dataclasses.replace(short, seed=s), warm_starts=[flight]).outcome
+             for s in SEEDS]
+    for o in found:
+        assert o["escaped"] and o["residual_velocity_mps"] >= v0 - 1e-9
+    assert abs(found[0]["residual_velocity_mps"] - found[1]["residual_velocity_mps"]) <= 0.05
+    with pytest.raises(opt.OptimizeError, match="warm start"):
+        opt.rates_from_commands(scenario.params, scenario.initial_state, np.zeros((5, 3)), 1800)

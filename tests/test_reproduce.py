@@ -9,6 +9,8 @@ import subprocess
 import sys
 import time
 
+import jax
+import numpy as np
 import pytest
 
 import evade  # noqa: F401
@@ -123,7 +125,10 @@ def test_killed_mid_ppo_resumes_and_finishes(smoke, tmp_path):
     assert not list(out.rglob(".*.tmp*"))
     # Resumed from its checkpoint, the PPO run is bitwise the uninterrupted one.
     member = "ppo_sweep/runs/c01-s0/checkpoint.msgpack"
-    assert (out / member).read_bytes() == (fresh / member).read_bytes()
+    (meta_a, a), (meta_b, b) = ckpt.read_meta(out / member), ckpt.read_meta(fresh / member)
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    assert meta_a["update"] == meta_b["update"]
+    assert (out / "ppo_sweep/runs/c01-s0/best.msgpack").read_bytes() == (fresh / "ppo_sweep/runs/c01-s0/best.msgpack").read_bytes()
     assert (out / "ppo_sweep/table5.csv").read_text() == (fresh / "ppo_sweep/table5.csv").read_text()
 
 

@@ -171,9 +171,12 @@ def test_a_killed_sweep_resumes_to_the_same_parameters(tmp_path):
     assert meta["update"] < 16, "the worker finished before it could be killed"
     assert not (killed / "groups" / "64x64" / "done.json").exists()
     assert main(args + ["--out", str(killed)]) == 0
-    a = (straight / "runs" / member_name(7, 0) / ckpt.FILENAME).read_bytes()
-    b = (killed / "runs" / member_name(7, 0) / ckpt.FILENAME).read_bytes()
-    assert a == b
+    # The same state bit for bit; the metadata alike but for the wall time.
+    (meta_a, a), (meta_b, b) = (ckpt.read_meta(d / "runs" / member_name(7, 0) / ckpt.FILENAME) for d in (straight, killed))
+    leaves_a, leaves_b = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(leaves_a) == len(leaves_b) and all(np.array_equal(x, y) for x, y in zip(leaves_a, leaves_b))
+    assert {k: v for k, v in meta_a.items() if k != "wall_s"} == {k: v for k, v in meta_b.items() if k != "wall_s"}
+    assert meta_b["wall_s"] > 0
     for name in ("episodes.csv", "evaluations.csv", "best.msgpack"):
         assert (killed / "runs" / member_name(7, 0) / name).read_bytes() == \
             (straight / "runs" / member_name(7, 0) / name).read_bytes(), name

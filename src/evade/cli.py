@@ -490,10 +490,13 @@ def cmd_optimize(args) -> int:
     except ValueError as err:
         raise UsageError(f"evade optimize: {err}") from err
     scenario = _load_scenario(args.scenario)
-    _log(f"evade optimize: {config.starts} starts, seed {config.seed}, levels {config.block_steps} steps/block, "
-         f"iterations {config.iterations}, {config.polish_rounds} polish rounds")
+    warm = _warm_starts(args.warm_start or [], scenario)
+    if len(warm) > config.starts:
+        raise UsageError(f"--warm-start: {len(warm)} warm starts for --starts {config.starts}; raise --starts")
+    _log(f"evade optimize: {config.starts} starts ({len(warm)} warm), seed {config.seed}, levels {config.block_steps} "
+         f"steps/block, iterations {config.iterations}, {config.polish_rounds} polish rounds")
     try:
-        opt = find_optimum(scenario, config, log=_log)
+        opt = find_optimum(scenario, config, log=_log, warm_starts=warm)
         if args.out:
             for rel in run_optimum_stage(scenario, Path(args.out), config, log=_log, optimum=opt)["paths"]:
                 _log(f"wrote {Path(args.out) / rel}")
@@ -507,6 +510,28 @@ def cmd_optimize(args) -> int:
              "replays it)")
     _print_outcome(opt.outcome, args.json, "optimal open-loop escape (plain simulator)")
     return 0
+
+
+def _warm_starts(paths: list[str], scenario) -> list:
+    """`--warm-start PATH`: a schedule file (.json) flown by the simulator, or an agent (a run
+    directory or checkpoint) flown deterministically; each flight's commands seed one start."""
+    from evade.engagement import simulate as sim
+    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.checkpoint import CheckpointError
+
+    flights = []
+    for path in paths:
+        try:
+            if path.endswith(".json"):
+                flights.append(sim.fly(scenario, _load_schedule(path, scenario)))
+            else:
+                agent = load_agent(path)
+                if agent.scenario.config != scenario.config:
+                    raise UsageError(f"--warm-start {path}: the agent was trained on another scenario")
+                flights.append(fly_agent(agent))
+        except CheckpointError as err:
+            raise UsageError(f"--warm-start {path}: {err}") from err
+    return flights
 
 
 def cmd_export(args) -> int:
@@ -661,6 +686,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Adam iterations of each control-grid level (default 120,80,60,60)")
     opt.add_argument("--polish-rounds", type=int, default=20, metavar="N",
                      help="rounds of constraint-tangent line search after the last level (default 20)")
+    opt.add_argument("--warm-start", action="append", metavar="PATH",
+                     help="seed a start with this flight's commands: an agent (run directory or checkpoint) or a "
+                          "schedule (.json); repeatable. The optimum is then at least as good as each")
     opt.add_argument("--scenario", metavar="FILE.toml", help="scenario config (default: the scenario page's)")
     opt.add_argument("--json", action="store_true", help="print the optimum's `evade simulate --json` object")
     opt.add_argument("--schedule-out", metavar="FILE.json", help="write the optimum's per-step command schedule")

@@ -290,11 +290,29 @@ class _Best:
         return float(self.v.max()) if np.isfinite(self.v).any() else float("nan")
 
 
+def rates_from_commands(params: EngagementParams, initial: EngagementState, commands_rad, horizon_steps: int):
+    """Per-step rates (horizon_steps, 2) in [-1, 1] that reproduce a command history (n, 2) in rad
+    (the commands in force over steps 0..n-1, e.g. an agent's flight): each step's change over the
+    rate limit, zero after the history ends."""
+    cmds = np.asarray(commands_rad, float)
+    if cmds.ndim != 2 or cmds.shape[1] != 2 or len(cmds) > horizon_steps:
+        raise OptimizeError(f"a warm start must be (n <= {horizon_steps}, 2) commands, got {cmds.shape}")
+    prev = np.concatenate([np.asarray(initial.efv_cmd)[None], cmds[:-1]])
+    rates = np.zeros((horizon_steps, 2))
+    rates[: len(cmds)] = np.clip((cmds - prev) / float(params.efv_rate_limit_rad), -1.0, 1.0)
+    return rates
+
+
 def optimize(params: EngagementParams, initial: EngagementState, config: OptimizeConfig = OptimizeConfig(),
-             capture_radius_m: float = 30.0, log: Callable[[str], None] | None = None) -> Result:
+             capture_radius_m: float = 30.0, log: Callable[[str], None] | None = None,
+             warm_starts=None) -> Result:
     """Multi-start projected Adam with an augmented Lagrangian over a coarse-to-fine control grid,
     then `polish` (module docstring). Deterministic for a given config (seed included) on a given
-    machine."""
+    machine.
+
+    `warm_starts` (W, N, 2) per-step rates (`rates_from_commands`, e.g. learned agents' flights)
+    replace the first W random starts; each is also offered as it is, so the answer is never worse
+    than any feasible warm start, and the polish refines it where it stays the start's best."""
     import time
 
     t0 = time.perf_counter()
@@ -302,8 +320,16 @@ def optimize(params: EngagementParams, initial: EngagementState, config: Optimiz
                       jnp.asarray(config.penalty), jnp.asarray(params.floor_enabled))
     n, b = config.horizon_steps, config.starts
     full = random_starts(jax.random.PRNGKey(config.seed), b, n)
-    lam = jnp.tile(jnp.asarray([config.initial_multiplier, 0.0]), (b, 1))
     best = _Best(b, n)
+    if warm_starts is not None and len(warm_starts):
+        warm = jnp.asarray(np.asarray(warm_starts, float))
+        if warm.ndim != 3 or warm.shape[1:] != (n, 2) or warm.shape[0] > b:
+            raise OptimizeError(f"warm starts must be (W <= starts = {b}, {n}, 2) rates, got {tuple(warm.shape)}")
+        full = full.at[: warm.shape[0]].set(warm)
+        ok = best.update(problem, warm, fly_batch(params, initial, warm, segment_steps=config.segment_steps))
+        if log:
+            log(f"  {warm.shape[0]} warm start(s), {int(ok.sum())} feasible: best {best.top:.4f} m/s")
+    lam = jnp.tile(jnp.asarray([config.initial_multiplier, 0.0]), (b, 1))
     history = []
     grad_fn = partial(loss_and_grad, params, initial, problem, segment_steps=config.segment_steps)
     for level, (block, iters, lr0) in enumerate(zip(config.block_steps, config.iterations, config.learning_rate)):

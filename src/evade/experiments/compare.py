@@ -96,7 +96,8 @@ def describe_run(run_dir: Path, algo: str) -> dict:
     episodes = run_dir / "episodes.csv"
     n_episodes = max(sum(1 for _ in open(episodes)) - 1, 0) if episodes.exists() else 0
     wall = meta.get("wall_s")
-    env_steps = meta.get("env_steps")
+    # A run handed on at its best state (a sweep's best/) was trained on past it.
+    env_steps = max(int(meta.get("env_steps") or 0), int(evals[-1].get("env_steps") or 0)) or None
     arch = run.get("config", {}).get("arch", [])
     return {
         "algo": algo, "run": str(run_dir), "architecture": "-".join(str(n) for n in [8, *arch, 2]),

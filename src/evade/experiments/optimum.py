@@ -71,12 +71,27 @@ class Optimum:
     trajectory: sim.Trajectory
 
 
+def warm_start_rates(scenario: Scenario, trajectory, horizon_steps: int) -> np.ndarray:
+    """An engagement's command history (a `Trajectory`: an agent's flight, a schedule's) as the
+    optimiser's per-step rates."""
+    from evade.engagement.optimize import rates_from_commands
+
+    cmds = np.asarray(trajectory.states.efv_cmd)[1:]  # states[i + 1].efv_cmd was in force over step i
+    return rates_from_commands(scenario.params, scenario.initial_state, cmds[:horizon_steps], horizon_steps)
+
+
 def find_optimum(scenario: Scenario, config: OptimizeConfig = OptimizeConfig(),
-                 log: Callable[[str], None] | None = None) -> Optimum:
+                 log: Callable[[str], None] | None = None, warm_starts: list | None = None) -> Optimum:
     """Run the optimiser, write its answer as a schedule, re-fly it with `simulate.fly` and check
-    that the two flights agree (OptimumError otherwise)."""
+    that the two flights agree (OptimumError otherwise). `warm_starts`: trajectories (agents' or
+    schedules' flights) that seed the first starts, so the answer is at least as good as each
+    feasible one."""
     cfg = scenario.config
-    result = optimize(scenario.params, scenario.initial_state, config, cfg.simulation.capture_radius_m, log=log)
+    warm = None
+    if warm_starts:
+        warm = np.stack([warm_start_rates(scenario, t, config.horizon_steps) for t in warm_starts[: config.starts]])
+    result = optimize(scenario.params, scenario.initial_state, config, cfg.simulation.capture_radius_m, log=log,
+                      warm_starts=warm)
     from evade.engagement.optimize import command_history
 
     n = int(result.flight["steps"])
@@ -297,7 +312,7 @@ def write_optimum(scenario: Scenario, out_dir: Path, opt: Optimum, config: Optim
 
 def run_optimum_stage(scenario: Scenario, out_dir: Path, config: OptimizeConfig = OptimizeConfig(),
                       log: Callable[[str], None] | None = None, optimum: Optimum | None = None,
-                      strict: bool = True) -> dict:
+                      strict: bool = True, warm_starts: list | None = None) -> dict:
     """Parts 1 and 2 into out_dir: optimum.md, baselines.md, schedules/*.json, figures/optimum_*.png
     (`optimum`: one already found, else `find_optimum` runs). A baseline that beats the optimum means
     the optimiser stopped short: with `strict` that raises OptimumError; without (a reduced budget),
@@ -305,7 +320,7 @@ def run_optimum_stage(scenario: Scenario, out_dir: Path, config: OptimizeConfig 
     {"optimum": outcome, "baselines": {name: outcome}, "beaten": [names], "paths": [the .md and .png
     files, relative to out_dir]}, JSON-ready."""
     out_dir = Path(out_dir)
-    opt = optimum if optimum is not None else find_optimum(scenario, config, log)
+    opt = optimum if optimum is not None else find_optimum(scenario, config, log, warm_starts)
     paths = write_optimum(scenario, out_dir, opt, config)
     baselines = classical_baselines(scenario, log)
     beaten = bound_violations(opt.outcome, {b.name: b.outcome for b in baselines})

@@ -233,8 +233,12 @@ def _stage_optimum(scenario: Scenario, out: Path, b: dict, log) -> dict:
     from evade.experiments.evaluation import fly_agent, load_agent
     from evade.experiments.optimum import bound_violations, run_optimum_stage, write_gap_table
 
-    stage = run_optimum_stage(scenario, out / "optimum", optimize_config(b), log, strict=False)
-    agents = {name: fly_agent(load_agent(path)).outcome for name, path in _learned_agents(out).items()}
+    flights = {name: fly_agent(load_agent(path)) for name, path in _learned_agents(out).items()}
+    config = optimize_config(b)
+    # The learned agents' flights seed starts: the optimum is then at least as good as each of them.
+    warm = [t for t in flights.values() if t.outcome["escaped"]][: config.starts]
+    stage = run_optimum_stage(scenario, out / "optimum", config, log, strict=False, warm_starts=warm)
+    agents = {name: t.outcome for name, t in flights.items()}
     head = {"optimum": {k: stage["optimum"][k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped")},
             "agents": {n: {k: a[k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped")}
                        for n, a in agents.items()}}

@@ -116,8 +116,10 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
         if saved.get("spec") != spec:
             raise ckpt.CheckpointError(f"{ckpt_path} belongs to a different sweep request")
         rows = [training._read_episodes(d / "episodes.csv", int(ts.update[0])) for d in run_dirs]
+        wall_before = float(saved.get("wall_s", 0.0))
     else:
         ts, rows = template, [[] for _ in members]
+        wall_before = 0.0
     for d in run_dirs:
         d.mkdir(parents=True, exist_ok=True)
 
@@ -171,21 +173,23 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
                 ckpt.save(run_dirs[i] / training.BEST_FILENAME, state,
                           {"run": metas[i], "update": row["update"], "env_steps": row["env_steps"], "evaluation": row})
             pending_best.clear()
-            ckpt.save(ckpt_path, ts, {"spec": spec, "update": update})
+            ckpt.save(ckpt_path, ts, {"spec": spec, "update": update,
+                                      "wall_s": round(wall_before + time.perf_counter() - t_start, 3)})
             (group_dir / HEARTBEAT).touch()
         latest = max((r[-1] for r in rows if r), key=lambda r: r[2], default=None)
         bar.advance(n * config.batch_size * len(members), time.perf_counter() - t0, latest)
     bar.close()
 
-    # Every member as a run of `evade train ppo`.
-    for i, (m, d) in enumerate(zip(members, run_dirs)):
-        mine = TrainState(*[f if name == "t" else jax.tree_util.tree_map(lambda x, i=i: x[i], f)
-                            for name, f in zip(TrainState._fields, ts)])
-        meta = training._meta(config, Schedule(jnp.float32(m["lr0"]), jnp.float32(m["k"])), m["seed"], scenario, env)
-        atomic_write(d / "run.json", json.dumps(meta, indent=1) + "\n")
-        ckpt.save(d / ckpt.FILENAME, mine, {"run": meta, "update": int(mine.update),
-                                            "env_steps": int(mine.update) * config.batch_size})
-    done = {"wall_s": round(time.perf_counter() - t_start, 1), "members": len(members),
+    # Every member as a run of `evade train ppo`; its wall time is its share of the group's.
+    wall_s = wall_before + time.perf_counter() - t_start
+    for i, d in enumerate(run_dirs):
+        mine = member_state(ts, i)
+        atomic_write(d / "run.json", json.dumps(metas[i], indent=1) + "\n")
+        ckpt.save(d / ckpt.FILENAME, mine, {"run": metas[i], "update": int(mine.update),
+                                            "env_steps": int(mine.update) * config.batch_size,
+                                            "wall_s": round(wall_s / len(members), 3),
+                                            "wall_s_note": f"the group's wall time / {len(members)} members"})
+    done = {"wall_s": round(wall_s, 1), "members": len(members),
             "env_steps": int(ts.update[0]) * config.batch_size * len(members),
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
     atomic_write(group_dir / "done.json", json.dumps(done, indent=1) + "\n")
