@@ -2,7 +2,9 @@
 
 Stages, in order: the scenario calibration (Table 4 analogue), the no-manoeuvre baseline (Fig. 4
 analogue), the PPO sweep (Table 5, Fig. 9), the SAC and DDPG baselines (Fig. 9), the ES refinement
-(Tables 6 and 7, Figs. 10 and 11), and the report (REPORT.md, report.html).
+(Tables 6 and 7, Figs. 10 and 11), beyond the paper the optimal open-loop escape with the classical
+baselines and every agent's gap to it, and robustness on held-out engagements (a randomised agent
+against the paper-style ones, heatmaps), then the report (REPORT.md, report.html).
 
 Each stage records that it finished in `stages/<stage>.json` (written last, atomically); a rerun
 skips finished stages and `--force STAGE` reruns one. The learning stages resume from their own

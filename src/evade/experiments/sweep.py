@@ -13,9 +13,11 @@ Layout of `--out DIR`:
 - `groups/<arch>/`: `spec.json`, the group's batched `checkpoint.msgpack` (every N updates; resume),
   `done.json` when finished (wall time, peak memory).
 - `runs/c<index>-s<seed>/`: each member as a run of `evade train ppo` (`run.json`,
-  `checkpoint.msgpack`, `episodes.csv`), so `evade evaluate` and `evade refine` take it.
-- `members.csv`, `table5.csv`/`table5.md` (the paper's numbers beside ours, mean +- std over seeds),
-  `best/` (the best escaping agent) with `best.json`, `training_curves.png` (the paper's Fig. 9, PPO).
+  `checkpoint.msgpack`, `episodes.csv`, and with `eval_every` `evaluations.csv` and `best.msgpack`,
+  its best evaluated state), so `evade evaluate` and `evade refine` take it.
+- `members.csv` (each member's best evaluation and its final policy's outcome), `table5.csv`/
+  `table5.md` (the paper's numbers beside ours, mean +- std over seeds), `best/` (the best escaping
+  agent, at its best evaluated state) with `best.json`, `training_curves.png` (the paper's Fig. 9, PPO).
 """
 
 from __future__ import annotations
