@@ -137,11 +137,11 @@ def test_latest_pull_up_is_the_latest(scenario, baselines):
     assert b.outcome["escaped"] and not sim.fly(scenario, later).outcome["escaped"]
 
 
-@pytest.mark.xfail(strict=False, reason="issue 8's 0.05 m/s is not met yet: the best start of each seed lands in a "
-                   "different basin (REDUCED measured 67.905 vs 67.991 m/s; the CLI's 16-start runs 68.60-69.08 m/s, "
-                   "docs/optimum.md)")
+@pytest.mark.xfail(strict=False, reason="from random starts alone the seeds' best starts land in different basins "
+                   "(REDUCED measured 67.905 vs 67.991 m/s; the CLI's 16-start runs 68.60-69.10 m/s, docs/optimum.md); "
+                   "warm-started they agree (test_a_warm_start_is_never_lost_and_makes_seeds_agree)")
 def test_two_seeds_agree(optima):
-    """The best value over starts, from two seeds' random starts (REDUCED configuration)."""
+    """The best value over starts, from two seeds' random starts alone (REDUCED configuration)."""
     v = [o.outcome["residual_velocity_mps"] for o in optima.values()]
     assert abs(v[0] - v[1]) <= 0.05, v
 
