@@ -40,7 +40,7 @@ PRESETS: dict[str, dict] = {
         "baselines": {"algos": ["sac", "ddpg"], "steps": 4096},
         "es": {"setups": [], "generations": 3, "candidates": 8, "sigma": 0.01},
         "optimum": {"starts": 2, "block_steps": [100], "iterations": [4], "learning_rate": [0.08],
-                    "polish_rounds": 1},
+                    "polish_rounds": 0},
         "robustness": {"steps": 16384, "num_envs": 16, "samples": 32, "grid": [3, 3]},
     },
     "quick": {
