@@ -150,11 +150,11 @@ def main() -> None:
     data = es.flight_data(agent)
     actor = agent.params["actor"]
     n_steps = agent.scenario.config.max_steps
-    one = es.Flight(agent.learner, n_steps, 1, 1)
+    one = es.CandidateFlight(agent.learner, n_steps, 1, 1)
     start = jax.tree_util.tree_map(lambda x: x[0], es.fly_candidates(one, data, jax.tree_util.tree_map(
         lambda x: x[None], actor)))
     n_dev = len(jax.devices())
-    default = es.Flight(agent.learner, n_steps, auto_chunk(actor), n_dev)
+    default = es.CandidateFlight(agent.learner, n_steps, auto_chunk(actor), n_dev)
 
     peak = matmul_peak_gflops()
     print(f"matmul peak: {peak:.1f} GFLOP/s", file=sys.stderr)
@@ -170,7 +170,7 @@ def main() -> None:
         for chunk in (1, 2, 4, default.padded(POPULATION) // n_dev):
             if chunk == default.chunk:
                 continue
-            r = time_generations(es.Flight(agent.learner, n_steps, chunk, n_dev), data, actor, start, 1)
+            r = time_generations(es.CandidateFlight(agent.learner, n_steps, chunk, n_dev), data, actor, start, 1)
             layouts.append(r)
             print(f"chunk {chunk}: {r['evals_per_s']:.1f} evals/s", file=sys.stderr)
     load_end = os.getloadavg()[0]

@@ -297,7 +297,7 @@ def _outcome(d, v, crashed=False):
     (10.0, 90.0, True, 0.0),
 ])
 def test_final_reward_eq_10_11(d, v, crashed, expected):
-    r = float(final_reward(reward_params(), _outcome(d, v, crashed)))
+    r = float(final_reward(reward_params(), _outcome(d, v, crashed), 30.0))
     assert r == pytest.approx(expected, rel=1e-12, abs=1e-12)
 
 
@@ -335,13 +335,13 @@ def test_r_pe_is_the_rate_of_the_los_angle(hold_episode, pull_episode, params, s
 
 def _phi(rec, i):
     o = sim.Outcome(**{k: rec["prospective_" + k][i] for k in sim.Outcome._fields})
-    return float(final_reward(reward_params(), o))
+    return float(final_reward(reward_params(), o, 30.0))
 
 
 def test_r_pv_potential_is_the_change_of_phi(pull_episode, params, env):
     rec = pull_episode.rec
     phi_prev = float(params.initial_potential)
-    assert phi_prev == pytest.approx(float(final_reward(params.reward, params.initial_prospective)), rel=1e-15)
+    assert phi_prev == pytest.approx(float(final_reward(params.reward, params.initial_prospective, params.engagement.capture_radius_m)), rel=1e-15)
     checked = 0
     for i in range(pull_episode.n - 1):
         phi = _phi(rec, i)
@@ -362,7 +362,7 @@ def test_r_pv_potential_telescopes_over_an_episode(hold_episode, pull_episode, p
         assert ep.rec["reward_pv"].sum() == pytest.approx(-phi0, rel=1e-9, abs=1e-9)
     # The episode's return: R_f + sum of R_pe - Phi(t0).
     for ep in (hold_episode, pull_episode):
-        r_f = float(final_reward(params.reward, outcome_of(ep.final)))
+        r_f = float(final_reward(params.reward, outcome_of(ep.final), params.engagement.capture_radius_m))
         assert ep.rec["reward_final"][-1] == pytest.approx(r_f, rel=1e-12)
         assert not ep.rec["reward_final"][:-1].any()
         assert ep.rec["reward"].sum() == pytest.approx(r_f + ep.rec["reward_pe"].sum() - phi0, rel=1e-9)

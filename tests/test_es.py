@@ -102,11 +102,13 @@ def test_archive_keeps_the_last_accepted_and_numbers_attempts_as_table_7():
     np.testing.assert_array_equal(new.best["w"], [3.0, 4.0, 5.0])
     assert int(new.best_attempt) == 1 + 2 * 4 + 1 and int(new.successes) == 2 and int(new.generation) == 3
     assert float(new.best_outcome.residual_velocity_mps) == 62.0
-    # A truncated engagement never reached its closest approach: not a success.
-    out_t = outcome([35.0], [99.0], [True], truncated=[True])
-    kept, rec = es.archive(state, out_t, {"w": jnp.ones((1, 3))}, "generation")
-    assert not rec.success[0] and int(kept.successes) == 0
-    np.testing.assert_array_equal(kept.best["w"], state.best["w"])
+    # Success is the simulator's verdict (evade.engagement.outcome), truncation included: a truncated
+    # engagement over R_c is an escape by the scenario page's rule, one that did not escape is not.
+    out_t = outcome([35.0, 40.0], [99.0, 98.0], [True, False], truncated=[True, True])
+    kept, rec = es.archive(state, out_t, {"w": jnp.stack([jnp.ones(3), 2 * jnp.ones(3)])}, "generation")
+    np.testing.assert_array_equal(rec.success, [True, False])
+    assert int(kept.successes) == 1
+    np.testing.assert_array_equal(kept.best["w"], jnp.ones(3))
 
 
 def test_sigma_reading_fitness_and_flops():
@@ -118,7 +120,9 @@ def test_sigma_reading_fitness_and_flops():
     o = Outcome(jnp.array([31.0, 15.0, 40.0]), z, jnp.array([60.0, 70.0, 80.0]), z, z, z,
                 jnp.array([True, False, False]), jnp.array([False, False, True]), jnp.zeros(3, bool), z)
     # eq. 10-11: 10 v + 30 for an escape, 30 d/30 for a capture, 0 for a crash
-    np.testing.assert_allclose(es.fitness_r_f(o), [630.0, 15.0, 0.0])
+    np.testing.assert_allclose(es.fitness_r_f(o, 30.0), [630.0, 15.0, 0.0])
+    # with R_c = 50 m: the 31 m "escape" flag is the caller's; K_d R_c = min(d, 50)
+    np.testing.assert_allclose(es.fitness_r_f(o, 50.0), [631.0, 15.0, 0.0])
     assert es.policy_flops((256, 256, 256)) == 2 * 133_632  # the paper's weight count (Sec. III-B)
     assert sum(s["generations"] * s["candidates"] for s in rf.paper_setups()) == 225_000
     assert [s["sigma"] for s in rf.paper_setups()] == [0.01] * 4 + [0.1] * 4 + [1.0] * 4
@@ -131,7 +135,7 @@ def test_sigma_reading_fitness_and_flops():
 def test_batched_flight_equals_evaluate_one_by_one(start):
     _, agent, start_outcome = start
     assert start_outcome["escaped"] and start_outcome["evasion_distance_m"] == pytest.approx(33.73, abs=0.01)
-    flight = es.Flight(agent.learner, agent.scenario.config.max_steps, chunk=CHUNK, devices=len(jax.devices()))
+    flight = es.CandidateFlight(agent.learner, agent.scenario.config.max_steps, chunk=CHUNK, devices=len(jax.devices()))
     out, cands = es.fly_perturbed(flight, es.flight_data(agent), agent.params["actor"], jax.random.PRNGKey(7), 0.01, 4)
     assert out.evasion_distance_m.shape == (4,)
     for i in range(4):

@@ -268,7 +268,7 @@ def test_sb3_ppo_trains_and_predicts(scenario):
         assert ep["r"] == pytest.approx(sum(sums.values()), abs=1e-5)
         assert sums["reward_pv"] == pytest.approx(-phi0, abs=1e-9)
         o = sim.Outcome(**{k: np.asarray(info[k]) for k in OUTCOME_KEYS})
-        assert sums["reward_final"] == pytest.approx(float(final_reward(env.unwrapped.params.reward, o)), rel=1e-12)
+        assert sums["reward_final"] == pytest.approx(float(final_reward(env.unwrapped.params.reward, o, env.unwrapped.params.engagement.capture_radius_m)), rel=1e-12)
 
     # The trained policy drives an episode through the env: actions in the action space.
     obs, _ = env.reset(seed=1)

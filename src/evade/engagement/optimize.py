@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evade.engagement import outcome as objective
 from evade.engagement import simulate as sim
 from evade.engagement.dynamics import (
     EngagementParams,
@@ -183,7 +184,7 @@ def constraints(problem: Problem, f: Flight):
 
 def feasible(problem: Problem, f: Flight):
     """An escape by the simulator's own test: ended, not crashed, evasion distance above R_c."""
-    return f.ended & ~f.crashed & (f.evasion_distance_m > problem.capture_radius_m)
+    return f.ended & objective.escaped(f.evasion_distance_m, f.crashed, problem.capture_radius_m)
 
 
 def augmented_lagrangian(problem: Problem, f: Flight, multipliers):
@@ -304,7 +305,7 @@ def rates_from_commands(params: EngagementParams, initial: EngagementState, comm
 
 
 def optimize(params: EngagementParams, initial: EngagementState, config: OptimizeConfig = OptimizeConfig(),
-             capture_radius_m: float = 30.0, log: Callable[[str], None] | None = None,
+             log: Callable[[str], None] | None = None,
              warm_starts=None) -> Result:
     """Multi-start projected Adam with an augmented Lagrangian over a coarse-to-fine control grid,
     then `polish` (module docstring). Deterministic for a given config (seed included) on a given
@@ -316,6 +317,7 @@ def optimize(params: EngagementParams, initial: EngagementState, config: Optimiz
     import time
 
     t0 = time.perf_counter()
+    capture_radius_m = params.capture_radius_m  # the scenario's R_c (evade.engagement.outcome)
     problem = Problem(jnp.asarray(capture_radius_m + config.margin_m), jnp.asarray(capture_radius_m),
                       jnp.asarray(config.penalty), jnp.asarray(params.floor_enabled))
     n, b = config.horizon_steps, config.starts

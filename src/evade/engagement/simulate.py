@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from evade.engagement import outcome as objective
 from evade.engagement import schedule as sched
 from evade.engagement.dynamics import (
     EngagementParams,
@@ -83,7 +84,7 @@ def outcome(params: EngagementParams, last: EngagementState, efv_accel, steps, c
         cpa_residual_velocity_mps=vec.norm(last.v_e + tau * efv_accel),
         time_s=last.step * params.dt_s,
         steps=steps,
-        escaped=(evasion > params.capture_radius_m) & ~crashed,
+        escaped=objective.escaped(evasion, crashed, params.capture_radius_m),
         crashed=crashed,
         truncated=truncated,
         pursuer_speed_mps=vec.norm(last.v_p),

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from evade.engagement import outcome as objective
 from evade.engagement import simulate as sim
 from evade.engagement.dynamics import (
     EngagementParams,
@@ -62,15 +63,14 @@ class RewardParams(NamedTuple):
     pe_weight: jnp.ndarray  # weight of R_pe
     pv_weight: jnp.ndarray  # weight of R_pv
     pv_mode: jnp.ndarray  # int, one of PV_MODES
-    speed_gain: jnp.ndarray  # K_v when escaped (10)
-    distance_gain_m: jnp.ndarray  # the 30.0 of eq. 10 (K_d times this)
+    speed_gain: jnp.ndarray  # K_v when escaped (10); R_c of eq. 10-11 is the scenario's capture radius
     prospective_steps: jnp.ndarray  # n_ref of the "prospective" mode
     discount: jnp.ndarray  # gamma of the "potential" mode: the learner's discount
 
 
 def reward_params(
     final_weight: float = 1.0, pe_weight: float = 1.0, pv_weight: float = 1.0, pv_mode: str = "potential",
-    speed_gain: float = 10.0, distance_gain_m: float = 30.0, prospective_steps: float = 1200.0,
+    speed_gain: float = objective.SPEED_GAIN, prospective_steps: float = 1200.0,
     discount: float = 1.0,
 ) -> RewardParams:
     if pv_mode not in PV_MODES:
@@ -79,7 +79,7 @@ def reward_params(
         raise ValueError(f"discount = {discount!r} must be in (0, 1]")
     f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
     return RewardParams(f(final_weight), f(pe_weight), f(pv_weight), jnp.asarray(PV_MODES[pv_mode], jnp.int32),
-                        f(speed_gain), f(distance_gain_m), f(prospective_steps), f(discount))
+                        f(speed_gain), f(prospective_steps), f(discount))
 
 
 
@@ -144,12 +144,9 @@ def noisy_observation(key, params: EnvParams, state: EngagementState, std) -> jn
     return _observation(params, jnp.where(exact, delta, noisy_delta), jnp.where(exact, w, noisy_w), state.efv_cmd)
 
 
-def final_reward(rp: RewardParams, o: sim.Outcome) -> jnp.ndarray:
-    """R_f = K_v v_E(t_{n-1}) + K_d 30 (eq. 10), K_v = 10 if the evasion distance > 30 m, else 0,
-    K_d = clip(d/30, 0, 1) (eq. 11); 0 for a crash (scenario page, "The floor")."""
-    k_v = jnp.where(o.evasion_distance_m > 30.0, rp.speed_gain, 0.0)
-    k_d = jnp.clip(o.evasion_distance_m / 30.0, 0.0, 1.0)
-    return jnp.where(o.crashed, 0.0, k_v * o.residual_velocity_mps + k_d * rp.distance_gain_m)
+def final_reward(rp: RewardParams, o: sim.Outcome, capture_radius_m) -> jnp.ndarray:
+    """R_f of eqs. 10-11 with this reward's K_v (evade.engagement.outcome.final_reward)."""
+    return objective.final_reward(o, capture_radius_m, rp.speed_gain)
 
 
 def los_angle_rate_radps(params: EnvParams, state: EngagementState):
@@ -212,7 +209,7 @@ class EscapeEnv:
                 jnp.radians(jnp.asarray(cfg.efv.alpha_limit_deg)), jnp.radians(jnp.asarray(cfg.efv.heel_limit_deg)),
             ),
             initial_prospective=o0,
-            initial_potential=final_reward(rp, o0),
+            initial_potential=final_reward(rp, o0, scenario.params.capture_radius_m),
             episode=episode,
         )
 
@@ -279,13 +276,13 @@ class EscapeEnv:
 
         def fly():
             p = prospective_outcome(ep, self.virtual, nxt)
-            return p, final_reward(rp, p)
+            return p, final_reward(rp, p, ep.capture_radius_m)
 
         if refresh is False:  # statically off: the virtual engagement is not even compiled
             prospective, phi = state.prospective, state.potential
         else:
             prospective, phi = jax.lax.cond(refresh, fly, lambda: (state.prospective, state.potential))
-        r_f = jnp.where(end.ended, final_reward(rp, o), 0.0)
+        r_f = jnp.where(end.ended, final_reward(rp, o, ep.capture_radius_m), 0.0)
         r_pe = los_angle_rate_radps(params, nxt)
         phi_next = jnp.where(end.ended, 0.0, phi)
         r_pv = jnp.select(

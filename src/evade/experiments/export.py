@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evade.files import atomic_write
 from evade.environment.env import ACTION_SIZE, OBS_SIZE
 
 FORMATS = ("onnx", "npz")
@@ -159,21 +160,13 @@ def onnx_model(actor: ActorArrays):
     return model
 
 
-def _atomic_bytes(path: Path, data: bytes) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-    return path
-
-
 def write(actor: ActorArrays, path: str | Path, fmt: str) -> Path:
     """Write the actor as ONNX or .npz (atomically)."""
     if fmt not in FORMATS:
         raise ExportError(f"--format {fmt!r}; choose one of {', '.join(FORMATS)}")
     path = Path(path)
     if fmt == "onnx":
-        return _atomic_bytes(path, onnx_model(actor).SerializeToString())
+        return atomic_write(path, onnx_model(actor).SerializeToString())
     import io
 
     arrays = {f"W{i}": w for i, w in enumerate(actor.weights)}
@@ -183,7 +176,7 @@ def write(actor: ActorArrays, path: str | Path, fmt: str) -> Path:
                   meta=np.asarray(json.dumps(actor.meta)))
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    return _atomic_bytes(path, buf.getvalue())
+    return atomic_write(path, buf.getvalue())
 
 
 def read_npz(path: str | Path) -> ActorArrays:

@@ -22,6 +22,7 @@ from typing import Callable, NamedTuple
 import jax
 import numpy as np
 
+from evade.engagement import outcome as objective
 from evade.engagement import schedule as sched
 from evade.engagement import simulate as sim
 from evade.engagement.optimize import OptimizeConfig, Result, optimize
@@ -90,8 +91,7 @@ def find_optimum(scenario: Scenario, config: OptimizeConfig = OptimizeConfig(),
     warm = None
     if warm_starts:
         warm = np.stack([warm_start_rates(scenario, t, config.horizon_steps) for t in warm_starts[: config.starts]])
-    result = optimize(scenario.params, scenario.initial_state, config, cfg.simulation.capture_radius_m, log=log,
-                      warm_starts=warm)
+    result = optimize(scenario.params, scenario.initial_state, config, log=log, warm_starts=warm)
     from evade.engagement.optimize import command_history
 
     n = int(result.flight["steps"])
@@ -138,12 +138,6 @@ def fly_schedules(scenario: Scenario, schedules: list[Schedule | None]) -> list[
     return out
 
 
-def _rank(o: dict) -> tuple:
-    """An escape beats any capture; among escapes the higher residual velocity, among captures the
-    larger evasion distance (the order of evaluation.outcome_rank)."""
-    return (bool(o["escaped"]), o["residual_velocity_mps"] if o["escaped"] else o["evasion_distance_m"])
-
-
 def _schedule(scenario: Scenario, rows: list[tuple[float, float, float]]) -> Schedule:
     e = scenario.config.efv
     return Schedule.from_dict({"t_s": [r[0] for r in rows], "alpha_deg": [r[1] for r in rows],
@@ -186,12 +180,12 @@ def classical_baselines(scenario: Scenario, log: Callable[[str], None] | None = 
 
     grid = ramps(_step_times(scenario, t_end, 10), np.arange(-a_max, a_max + 1e-9, 1.0))
     outs = fly_schedules(scenario, [_schedule(scenario, [(t, a, h0)]) for t, a in grid])
-    t_b, a_b = grid[max(range(len(grid)), key=lambda k: _rank(outs[k]))]
+    t_b, a_b = grid[max(range(len(grid)), key=lambda k: objective.rank(outs[k]))]
     dt = cfg.simulation.dt_s
     fine = ramps([round(t_b + k * dt, 9) for k in range(-10, 11) if t_b + k * dt >= 0],
                  [a for a in np.arange(a_b - 1.0, a_b + 1.0 + 1e-9, 0.05) if abs(a) <= a_max])
     fine_outs = fly_schedules(scenario, [_schedule(scenario, [(t, a, h0)]) for t, a in fine])
-    k = max(range(len(fine)), key=lambda k: _rank(fine_outs[k]))
+    k = max(range(len(fine)), key=lambda k: objective.rank(fine_outs[k]))
     t_b, a_b = fine[k]
     found.append(Baseline("best_ramp", "one rate-limited ramp of alpha: from t0 at the full rate to alpha_T, "
                           "then held (heel held)", f"t0 = {t_b:.2f} s, alpha_T = {a_b:.2f} deg",
@@ -201,7 +195,7 @@ def classical_baselines(scenario: Scenario, log: Callable[[str], None] | None = 
     # The break turn: heel to +-90 deg and alpha to its limit, both at the full rate, from t0.
     turns = [(t, s) for s in (1.0, -1.0) for t in starts]
     outs = fly_schedules(scenario, [_schedule(scenario, [(t, a_max, s * h_max)]) for t, s in turns])
-    k = max(range(len(turns)), key=lambda k: _rank(outs[k]))
+    k = max(range(len(turns)), key=lambda k: objective.rank(outs[k]))
     t_b, s_b = turns[k]
     found.append(Baseline("break_turn", f"heel to {'+' if s_b > 0 else '-'}{h_max:g} deg and alpha to {a_max:g} "
                           "deg, both at the rate limit, from t0 (the best t0)",
@@ -220,7 +214,7 @@ def classical_baselines(scenario: Scenario, log: Callable[[str], None] | None = 
                     rows = [(round(t0 + j * half, 9), hi if j % 2 == 0 else lo, h0) for j in range(n)]
                     weaves.append(((hi, lo, half, t0), _schedule(scenario, rows)))
     outs = fly_schedules(scenario, [w[1] for w in weaves])
-    k = max(range(len(weaves)), key=lambda k: _rank(outs[k]))
+    k = max(range(len(weaves)), key=lambda k: objective.rank(outs[k]))
     (hi, lo, half, t0), s = weaves[k]
     found.append(Baseline("vertical_weave", "from t0, alpha targets alternate alpha_hi and alpha_lo every half "
                           f"period (pull first), each approached at the {rate:g} deg/step limit (heel held)",

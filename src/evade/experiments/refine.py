@@ -285,10 +285,10 @@ def default_flight(learner, n_steps: int, actor, chunk: int | None = None, devic
     """The batched flight's settings: every host device, and `auto_chunk` candidates per chunk."""
     import jax
 
-    from evade.learners.es import Flight
+    from evade.learners.es import CandidateFlight
 
     try:
-        return Flight(learner, n_steps, auto_chunk(actor) if chunk is None else chunk,
+        return CandidateFlight(learner, n_steps, auto_chunk(actor) if chunk is None else chunk,
                       len(jax.devices()) if devices is None else devices)
     except ValueError as err:
         raise RefineError(f"--chunk/--devices: {err}") from err

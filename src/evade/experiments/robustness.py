@@ -32,7 +32,9 @@ from evade.engagement import simulate as sim
 from evade.environment import randomize
 from evade.environment.env import EnvParams, EscapeEnv
 from evade.environment.randomize import Domain
-from evade.experiments.evaluation import Agent, evaluate_params, load_agent
+from evade.learners import flight
+from evade.learners.flight import evaluate_params
+from evade.learners.registry import Agent, load_agent
 from evade.experiments.tables import atomic_write, write_table
 
 SAMPLE_STREAM = 0x5EED
@@ -128,34 +130,12 @@ def grid(env: EscapeEnv, params: EnvParams, scenario, shape: tuple[int, int] = G
     return Engagements(keys, obs, states, geometry)
 
 
-@partial(jax.jit, static_argnums=(0, 1))
-def _fly(learner, env: EscapeEnv, env_params: EnvParams, agent_params, norm, keys, obs, states) -> sim.Outcome:
-    """The deterministic policy through every engagement of the batch, each to its end."""
-
-    def one(key, obs, state):
-        key = jax.random.fold_in(key, 3)  # the first observation's noise came from fold_in(key, 2)
-        eng = state.engagement
-        zero = jnp.zeros((), bool)
-        o0 = sim.outcome(env_params.engagement, eng, jnp.zeros(3), eng.step, zero, zero)
-
-        def body(c):
-            obs, state, _, t = c
-            action = learner.act(agent_params, norm, obs)
-            obs, state, _, _, _, info = env.step(jax.random.fold_in(key, t), state, action, env_params, False)
-            return obs, state, sim.Outcome(**{k: info[k] for k in sim.Outcome._fields}), t + 1
-
-        c = jax.lax.while_loop(lambda c: ~c[1].done, body, (obs, state, o0, jnp.zeros((), jnp.int32)))
-        return c[2]
-
-    return jax.vmap(one)(keys, obs, states)
-
-
 def fly(agent: Agent, env: EscapeEnv, env_params: EnvParams, batch: Engagements) -> dict:
     """Fly the agent's deterministic policy through the batch: the outcomes as numpy arrays (the keys
     of `evade simulate --json`). Spread over the host's devices when the batch is large enough."""
     n = int(batch.keys.shape[0])
     keys, obs, states = sim.shard_batch((batch.keys, batch.obs, batch.states), n)
-    o = _fly(agent.learner, env, env_params, agent.params, agent.obs_norm, keys, obs, states)
+    o = flight.fly_engagements(agent.learner, env, env_params, agent.params, agent.obs_norm, keys, obs, states)
     return {k: np.asarray(v) for k, v in o._asdict().items()}
 
 

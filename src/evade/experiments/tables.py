@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 from pathlib import Path
 from typing import Sequence
+
+from evade.files import atomic_write
+
+__all__ = ["atomic_write", "markdown", "write_table"]
 
 
 def _fmt(v) -> str:
@@ -15,17 +18,6 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.6g}" if abs(v) < 1e6 else f"{v:.6e}"
     return str(v)
-
-
-def atomic_write(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    tmp.replace(path)
-    for stale in path.parent.glob(f".{path.name}.tmp*"):  # left by a writer killed mid-write
-        stale.unlink(missing_ok=True)
-    return path
 
 
 def markdown(header: Sequence[str], rows: Sequence[Sequence]) -> str:

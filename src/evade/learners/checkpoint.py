@@ -5,13 +5,14 @@ half-written checkpoint and never overwrites a good one with a bad one."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import flax.serialization
 import jax
 import numpy as np
+
+from evade.files import atomic_write
 
 FORMAT = "evade-checkpoint-v1"
 FILENAME = "checkpoint.msgpack"
@@ -23,17 +24,9 @@ class CheckpointError(ValueError):
 
 def save(path: str | Path, tree: Any, meta: dict) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     state = jax.tree_util.tree_map(np.asarray, flax.serialization.to_state_dict(jax.device_get(tree)))
     blob = flax.serialization.msgpack_serialize({"format": FORMAT, "meta": json.dumps(meta), "state": state})
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(blob)
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
-    for stale in path.parent.glob(f".{path.name}.tmp*"):  # left by a writer killed mid-write
-        stale.unlink(missing_ok=True)
+    atomic_write(path, blob)
     return path
 
 

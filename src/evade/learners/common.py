@@ -31,10 +31,10 @@ def learning_rate(schedule: Schedule, env_steps, total_steps):
 def training_params(env_params: EnvParams, config) -> EnvParams:
     """The environment's parameters with `config`'s reward weights (R_f, R_pe, R_pv and the R_pv form),
     and the shaping discount set to `config.gamma` (potential-based shaping must use the learner's
-    discount). The scenario's own gains (K_v, the 30 m of eq. 10, n_ref) are kept."""
+    discount). The scenario's own gains (K_v, n_ref) are kept; R_c is the scenario's."""
     base = env_params.reward
     rp = reward_params(config.final_weight, config.pe_weight, config.pv_weight, config.pv_mode,
                        discount=config.gamma)
-    rp = rp._replace(speed_gain=base.speed_gain, distance_gain_m=base.distance_gain_m,
+    rp = rp._replace(speed_gain=base.speed_gain,
                      prospective_steps=base.prospective_steps)
     return env_params._replace(reward=rp)

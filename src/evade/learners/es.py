@@ -5,8 +5,8 @@ The elitist search of the paper. The start (attempt 0) is the best PPO agent's a
 draws S candidates, each the best-so-far actor with every weight and bias of its mean network
 perturbed by independent N(0, std^2) noise (the log-std is left alone: it does not move the
 deterministic policy). Each candidate flies one deterministic engagement. A candidate *succeeds*
-when it escapes (evasion distance > the 30 m capture radius, no crash, the closest approach reached
-before the time limit); a successful candidate is *accepted* when its residual velocity beats the
+when it escapes (evade.engagement.outcome: evasion distance above the scenario's capture radius, no
+crash); a successful candidate is *accepted* when its residual velocity beats the
 best so far. The best-so-far therefore never gets worse, and the reported actor is never worse than
 the start (paper, remark 1 of Sec. IV-C).
 
@@ -53,7 +53,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evade.engagement import outcome as objective
 from evade.engagement.simulate import Outcome
+from evade.learners import flight as policy_flight
 
 ACCEPTANCE_RULES = ("sequential", "generation")
 """How candidates of one generation are accepted (see the module docstring)."""
@@ -67,10 +69,6 @@ UNROLL_MAX = 8
 """Chunks up to this size run each candidate's forward pass as its own matrix-vector products;
 larger ones as one vmapped (batched) product."""
 
-FITNESS_SPEED_GAIN = 10.0
-"""K_v of eq. 10 when the evasion distance exceeds 30 m."""
-FITNESS_DISTANCE_M = 30.0
-"""The 30.0 of eq. 10-11: K_d = clip(d / 30, 0, 1)."""
 
 
 def std_from_sigma(sigma: float, sigma_is_variance: bool = False) -> float:
@@ -86,19 +84,11 @@ def std_from_sigma(sigma: float, sigma_is_variance: bool = False) -> float:
 # Outcomes, success and acceptance.
 
 
-def succeeded(o: Outcome) -> jnp.ndarray:
-    """The paper's escape test: evasion distance above the capture radius (30 m) without a crash
-    (`escaped`), at a real closest approach (not cut off by the time limit)."""
-    return o.escaped & ~o.truncated
-
-
-def fitness_r_f(o: Outcome) -> jnp.ndarray:
-    """The final reward R_f of eqs. 10-11 as a fitness to maximise: K_v v + K_d 30 with K_v = 10 for a
-    success (else 0) and K_d = clip(d / 30, 0, 1); 0 for a crash. Every success ranks above every
-    failure, successes by residual velocity, failures by evasion distance."""
-    k_v = jnp.where(succeeded(o), FITNESS_SPEED_GAIN, 0.0)
-    k_d = jnp.clip(o.evasion_distance_m / FITNESS_DISTANCE_M, 0.0, 1.0)
-    return jnp.where(o.crashed, 0.0, k_v * o.residual_velocity_mps + k_d * FITNESS_DISTANCE_M)
+def fitness_r_f(o: Outcome, capture_radius_m) -> jnp.ndarray:
+    """The final reward R_f of eqs. 10-11 (evade.engagement.outcome.final_reward, K_v = 10) as a
+    fitness to maximise: every escape ranks above every failure, escapes by residual velocity,
+    failures by evasion distance."""
+    return objective.final_reward(o, capture_radius_m)
 
 
 def accept(best_velocity_mps, ok, velocity_mps, rule: str = "sequential") -> jnp.ndarray:
@@ -117,10 +107,6 @@ def accept(best_velocity_mps, ok, velocity_mps, rule: str = "sequential") -> jnp
         i = jnp.argmax(v)
         return (jnp.arange(v.shape[0]) == i) & (v[i] > best_velocity_mps)
     raise ValueError(f"acceptance rule {rule!r}; allowed: {', '.join(ACCEPTANCE_RULES)}")
-
-
-def _best_velocity(o: Outcome):
-    return jnp.where(succeeded(o), o.residual_velocity_mps, -jnp.inf)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -166,7 +152,7 @@ def with_search_space(actor, part):
 
 
 @dataclass(frozen=True)
-class Flight:
+class CandidateFlight:
     """Static settings of the batched candidate flight (hashable: a static argument of jit).
 
     learner: the agent's learner (anything with `act(params, norm, obs)` and `env`; the paper's is
@@ -200,7 +186,7 @@ class FlightData(NamedTuple):
 
 
 def flight_data(agent) -> FlightData:
-    """The flight data of a loaded agent (evade.experiments.evaluation.Agent or alike)."""
+    """The flight data of a loaded agent (evade.learners.registry.Agent or alike)."""
     return FlightData(agent.learner.env.default_params(agent.scenario), agent.obs_norm, agent.params)
 
 
@@ -211,17 +197,11 @@ def mean_action(learner, data: FlightData, actor, obs):
     return learner.act({**data.params, "actor": actor}, data.norm, obs)
 
 
-def _fly_chunk(flight: Flight, data: FlightData, actors) -> Outcome:
-    """Fly `chunk` candidates (a leading axis on every leaf of `actors`) through one engagement each,
-    until all of them have ended; each freezes at its end, as `evaluation._fly` does."""
+def _fly_chunk(flight: CandidateFlight, data: FlightData, actors) -> Outcome:
+    """Fly `chunk` candidates (a leading axis on every leaf of `actors`) through one engagement each
+    (evade.learners.flight.fly, the flight `evade evaluate` makes)."""
     env, learner, c = flight.learner.env, flight.learner, flight.chunk
-    env_params = data.env_params
-    key = jax.random.PRNGKey(0)  # the dynamics are deterministic; the key is part of the signature
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jnp.broadcast_to(key, (c,) + key.shape), env_params)
-    one = jax.tree_util.tree_map(lambda x: x[0], state)
-    shapes = jax.eval_shape(lambda: env.step(key, one, jnp.zeros(2), env_params, False)[5])
-    info0 = {k: jnp.zeros((c,) + shapes[k].shape, shapes[k].dtype) for k in Outcome._fields}
-    step = jax.vmap(lambda s, a: env.step(key, s, a, env_params, False))
+    obs, state, keys = policy_flight.starts(env, data.env_params, c)
     if c <= UNROLL_MAX:
         # Each candidate's forward pass on its own: c matrix-vector products on weights that stay in
         # cache (XLA's batched product ran slower on CPU, docs/es.md).
@@ -233,25 +213,10 @@ def _fly_chunk(flight: Flight, data: FlightData, actors) -> Outcome:
         def policy(obs):
             return jax.vmap(lambda a, o: mean_action(learner, data, a, o))(actors, obs)
 
-    def live(carry):
-        return jnp.any(~carry[1].done) & (carry[3] < flight.n_steps)
-
-    def body(carry):
-        obs, state, info_last, t = carry
-        obs2, state2, _, _, _, info = step(state, policy(obs))
-        keep = state.done
-
-        def hold(a, b):
-            return jnp.where(keep.reshape(keep.shape + (1,) * (a.ndim - 1)), a, b)
-
-        state2 = jax.tree_util.tree_map(hold, state, state2)
-        return hold(obs, obs2), state2, {k: hold(info_last[k], info[k]) for k in info_last}, t + 1
-
-    _, _, info, _ = jax.lax.while_loop(live, body, (obs, state, info0, jnp.zeros((), jnp.int32)))
-    return Outcome(**info)
+    return policy_flight.fly(env, data.env_params, policy, obs, state, keys, flight.n_steps)
 
 
-def _chunked(flight: Flight, fn, xs):
+def _chunked(flight: CandidateFlight, fn, xs):
     """lax.map of fn over chunks of `chunk` along the leading axis of xs; outputs flattened back."""
     n = jax.tree_util.tree_leaves(xs)[0].shape[0]
     blocks = jax.tree_util.tree_map(lambda x: x.reshape((n // flight.chunk, flight.chunk) + x.shape[1:]), xs)
@@ -260,13 +225,13 @@ def _chunked(flight: Flight, fn, xs):
 
 
 @partial(jax.jit, static_argnums=0)
-def fly_block(flight: Flight, data: FlightData, actors) -> Outcome:
+def fly_block(flight: CandidateFlight, data: FlightData, actors) -> Outcome:
     """The outcomes of a block of actors (a leading axis, a whole number of chunks) on one device."""
     return _chunked(flight, lambda a: _fly_chunk(flight, data, a), actors)
 
 
 @partial(jax.jit, static_argnums=0)
-def fly_perturbed_block(flight: Flight, data: FlightData, parent, key, std, indices):
+def fly_perturbed_block(flight: CandidateFlight, data: FlightData, parent, key, std, indices):
     """Candidates `indices` of a generation (`perturb(parent, key, i, std)`), drawn and flown on one
     device; returns their outcomes and the candidates (so that the one accepted is exactly the one
     flown). The block's noise is drawn in one vectorised call before the flights: drawn chunk by
@@ -288,12 +253,12 @@ def _spread(fn, blocks: list, shared: tuple):
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate([jax.device_put(x, devices[0]) for x in xs]), *outs)
 
 
-def _split(flight: Flight, xs, n_padded: int) -> list:
+def _split(flight: CandidateFlight, xs, n_padded: int) -> list:
     per = n_padded // flight.devices
     return [jax.tree_util.tree_map(lambda x, d=d: x[d * per:(d + 1) * per], xs) for d in range(flight.devices)]
 
 
-def fly_candidates(flight: Flight, data: FlightData, actors) -> Outcome:
+def fly_candidates(flight: CandidateFlight, data: FlightData, actors) -> Outcome:
     """The outcomes of a population of actors (a leading axis of size S on every leaf), each flown
     deterministically through one engagement, spread over `flight.devices`. Padded to whole chunks
     with copies of the first candidate; the padding's outcomes are dropped."""
@@ -306,7 +271,7 @@ def fly_candidates(flight: Flight, data: FlightData, actors) -> Outcome:
     return jax.tree_util.tree_map(lambda x: x[:n], out)
 
 
-def fly_perturbed(flight: Flight, data: FlightData, parent, key, std, n: int):
+def fly_perturbed(flight: CandidateFlight, data: FlightData, parent, key, std, n: int):
     """Candidates 0..n-1 of a generation, flown (see `fly_perturbed_block`), spread over the
     devices. Returns (outcomes, candidates), each with a leading axis n."""
     indices = jnp.arange(flight.padded(n), dtype=jnp.int32)
@@ -350,8 +315,8 @@ def archive(state: SearchState, out: Outcome, candidates, rule: str = "sequentia
     """The best-so-far updated with one generation's candidates (leading axis S) under `rule`, and
     the generation's record."""
     n = out.evasion_distance_m.shape[0]
-    ok = succeeded(out)
-    accepted = accept(_best_velocity(state.best_outcome), ok, out.residual_velocity_mps, rule)
+    ok = out.escaped
+    accepted = accept(objective.escape_velocity(state.best_outcome), ok, out.residual_velocity_mps, rule)
     found = jnp.any(accepted)
     last = n - 1 - jnp.argmax(accepted[::-1])
 
@@ -366,7 +331,7 @@ def archive(state: SearchState, out: Outcome, candidates, rule: str = "sequentia
     return new, GenerationRecord(out, ok, accepted)
 
 
-def elitist_generation(flight: Flight, data: FlightData, state: SearchState, key, std, n: int,
+def elitist_generation(flight: CandidateFlight, data: FlightData, state: SearchState, key, std, n: int,
                        rule: str = "sequential"):
     """One generation of the paper's elitist search: n perturbations of the best-so-far, flown in one
     batched call, accepted under `rule`. The generation's noise is keyed by fold_in(key, generation),
@@ -398,7 +363,7 @@ class EvosaxSearch:
     archive (the `sequential` rule): the reported actor is never worse than the start, whatever the
     strategy's own mean does."""
 
-    def __init__(self, name: str, flight: Flight, n: int, actor, std: float):
+    def __init__(self, name: str, flight: CandidateFlight, n: int, actor, std: float):
         import optax
         from evosax import algorithms
 
@@ -427,8 +392,9 @@ class EvosaxSearch:
         # Flown as float32 (the actor's dtype), and told back as flown.
         return jax.vmap(lambda part: with_search_space(best, part))(population), es_state
 
-    def _tell_fn(self, key, state: SearchState, es_state, candidates, out: Outcome):
-        es_state, _ = self.strategy.tell(key, search_space(candidates), -fitness_r_f(out), es_state, self.params)
+    def _tell_fn(self, key, state: SearchState, es_state, candidates, out: Outcome, capture_radius_m):
+        fitness = fitness_r_f(out, capture_radius_m)
+        es_state, _ = self.strategy.tell(key, search_space(candidates), -fitness, es_state, self.params)
         state, record = archive(state, out, candidates, "sequential")
         return state, _float64(es_state), record
 
@@ -436,7 +402,7 @@ class EvosaxSearch:
         k_ask, k_tell = jax.random.split(jax.random.fold_in(key, state.generation))
         candidates, es_state = self._ask(k_ask, es_state, state.best)
         out = fly_candidates(self.flight, data, candidates)
-        return self._tell(k_tell, state, es_state, candidates, out)
+        return self._tell(k_tell, state, es_state, candidates, out, data.env_params.engagement.capture_radius_m)
 
 
 def policy_flops(arch: tuple[int, ...], obs_size: int = 8, action_size: int = 2) -> int:

@@ -16,39 +16,44 @@ gradient step.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from evade.environment.env import PV_MODES, EnvParams, EnvState, EscapeEnv
+from evade.environment.env import EnvParams, EnvState, EscapeEnv
 from evade.learners import replay
 from evade.learners.common import Schedule, learning_rate, training_params
+from evade.learners.config import LearnerConfig
 from evade.learners.networks import Critic
 
 
 @dataclass(frozen=True)
-class OffPolicyConfig:
-    """Settings shared by SAC and DDPG. The paper gives the actor's architecture (Table 1) and the
-    budget (Table 2's S_T); it does not describe its SAC or DDPG, so the rest are the algorithms'
-    usual values except where this environment measured otherwise (docs/offpolicy.md)."""
+class OffPolicyConfig(LearnerConfig):
+    """Settings shared by SAC and DDPG: the learners' shared ones (evade.learners.config.LearnerConfig)
+    and these. The paper gives the actor's architecture (Table 1) and the budget (Table 2's S_T); it
+    does not describe its SAC or DDPG, so the rest are the algorithms' usual values except where this
+    environment measured otherwise (docs/offpolicy.md)."""
 
     name: ClassVar[str] = "offpolicy"
+    positive_ints: ClassVar[tuple[str, ...]] = LearnerConfig.positive_ints + (
+        "gradient_steps", "minibatch_size", "buffer_size")
+    layer_fields: ClassVar[tuple[str, ...]] = ("arch", "critic_arch")
 
     arch: tuple[int, ...] = (256, 256, 256)
     """Actor hidden layers (Table 1, ReLU): the PPO sweep's best architecture, the paper's 6th."""
-    critic_arch: tuple[int, ...] = (256, 256)
-    """Q-critic hidden layers (ReLU), input (observation, action). The paper does not describe its
-    critics; two layers of 256 are SAC's and TD3's published size (and SB3's), and cost 2/3 of three."""
-    total_steps: int = 3_500_000
-    """S_T: environment steps of the whole run (the paper's 3.5M)."""
     num_envs: int = 32
     """Parallel environments stepped together (one vector step writes num_envs transitions)."""
     rollout_steps: int = 128
     """Vector steps per update (the unit of metrics and checkpoints): 32 x 128 = 4096 environment
     steps, PPO's batch, so --checkpoint-every means the same number of environment steps."""
+    k: float = field(default=0.0, compare=False)
+    """Exponent k of eq. 14 (0: a constant rate, the algorithms' usual)."""
+    critic_arch: tuple[int, ...] = (256, 256)
+    """Q-critic hidden layers (ReLU), input (observation, action). The paper does not describe its
+    critics; two layers of 256 are SAC's and TD3's published size (and SB3's), and cost 2/3 of three."""
     gradient_steps: int = 2
     """Gradient steps after every vector step. The update-to-data ratio is gradient_steps / num_envs
     = 1/16: 219k gradient steps over 3.5M environment steps, ~25 min for SAC on this 2-core machine
@@ -60,75 +65,23 @@ class OffPolicyConfig:
     ~800 episodes of ~1250 steps."""
     learning_starts: int = 10_000
     """Environment steps of uniform random actions, with no gradient step, that fill the buffer first."""
-    gamma: float = 0.999
-    """Discount. As for PPO: episodes are ~1200 steps and the reward that matters comes at the end;
-    0.999 keeps 0.3 of it at the start, 0.99 would keep 1e-5."""
     tau: float = 0.005
     """Polyak rate of the target networks: target <- (1 - tau) target + tau online, every gradient step."""
-    reward_scale: float = 0.01
-    """Rewards are multiplied by this before learning (PPO's): R_f is ~500-700, the per-step terms ~0.1-1."""
-    final_weight: float = 1.0
-    """Weight of R_f (eq. 10) in the training reward (PPO's default: the same reward for all three)."""
-    pe_weight: float = 0.01
-    """Weight of R_pe (eq. 13, rad/s); PPO's 0.01 = dt, which makes its sum the change of the LOS angle."""
-    pv_weight: float = 0.0
-    """Weight of R_pv (eq. 12, the virtual engagement); PPO's 0 (which also skips the virtual
-    engagement, the dominant cost of a step)."""
-    pv_mode: str = "potential"
-    """How R_pv is formed when pv_weight > 0 (see evade.environment.env.PV_MODES)."""
 
     def __post_init__(self):
+        super().__post_init__()
         n = self.name
-        for field in ("total_steps", "num_envs", "rollout_steps", "gradient_steps", "minibatch_size", "buffer_size"):
-            v = getattr(self, field)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{n}.{field} = {v!r} must be a positive integer")
-        if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
+        if not isinstance(self.learning_starts, int) or isinstance(self.learning_starts, bool) or self.learning_starts < 0:
             raise ValueError(f"{n}.learning_starts = {self.learning_starts!r} must be an integer >= 0")
-        for field in ("arch", "critic_arch"):
-            sizes = getattr(self, field)
-            if not sizes or any(not isinstance(s, int) or s < 1 for s in sizes):
-                raise ValueError(f"{n}.{field} = {sizes!r} must be a non-empty tuple of positive layer sizes")
         if self.buffer_size < self.num_envs:
             raise ValueError(f"{n}.buffer_size = {self.buffer_size} is smaller than one vector step ({self.num_envs})")
-        if self.total_steps < self.batch_size:
-            raise ValueError(f"{n}.total_steps = {self.total_steps} is less than one update ({self.batch_size})")
-        if self.pv_mode not in PV_MODES:
-            raise ValueError(f"{n}.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
-        for field in ("final_weight", "pe_weight", "pv_weight", "reward_scale"):
-            if not isinstance(getattr(self, field), (int, float)):
-                raise ValueError(f"{n}.{field} = {getattr(self, field)!r} must be a number")
-        for field, lo, hi in (("gamma", 0.0, 1.0), ("tau", 0.0, 1.0)):
-            v = getattr(self, field)
-            if not lo < v <= hi:
-                raise ValueError(f"{n}.{field} = {v!r} must be in ({lo}, {hi}]")
-
-    @property
-    def batch_size(self) -> int:
-        """Environment steps per update (the name PPO's config uses for the same thing)."""
-        return self.num_envs * self.rollout_steps
-
-    @property
-    def num_updates(self) -> int:
-        return self.total_steps // self.batch_size
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"{n}.tau = {self.tau!r} must be in (0.0, 1.0]")
 
     @property
     def update_to_data(self) -> float:
         """Gradient steps per environment step."""
         return self.gradient_steps / self.num_envs
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["arch"] = list(self.arch)
-        d["critic_arch"] = list(self.critic_arch)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict):
-        d = dict(d)
-        d["arch"] = tuple(d["arch"])
-        d["critic_arch"] = tuple(d["critic_arch"])
-        return cls(**d)
 
 
 class TrainState(NamedTuple):

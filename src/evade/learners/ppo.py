@@ -8,49 +8,56 @@ batch together. The inner steps (rollout, advantages, loss, update) are top-leve
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import NamedTuple
+from dataclasses import dataclass, field
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from evade.environment.env import PV_MODES, EnvParams, EnvState, EscapeEnv
+from evade.environment.env import EnvParams, EnvState, EscapeEnv
 from evade.learners.common import Schedule, learning_rate, training_params
+from evade.learners.config import LearnerConfig
 from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob
 
 __all__ = ["PPO", "PPOConfig", "Schedule", "learning_rate", "ObsNorm", "TrainState", "Transition"]
 
 
 @dataclass(frozen=True)
-class PPOConfig:
-    """PPO's settings. Those the paper gives are its Tables 1 and 2; the others are ours."""
+class PPOConfig(LearnerConfig):
+    """PPO's settings: the shared ones (evade.learners.config.LearnerConfig) and these. Those the paper
+    gives are its Tables 1 and 2; the others are ours."""
+
+    name: ClassVar[str] = "ppo"
+    positive_ints: ClassVar[tuple[str, ...]] = LearnerConfig.positive_ints + ("epochs", "minibatches")
 
     arch: tuple[int, ...] = (256, 256, 256)
     """Actor hidden layers (Table 1, ReLU); the critic uses the same."""
-    total_steps: int = 3_500_000
-    """S_T: environment steps of the whole run (the paper's 3.5M)."""
     num_envs: int = 64
     """Parallel environments. 64 keeps a 3.5M-step run's virtual engagements affordable on 2 cores
     while giving 64 episodes per ~1200-step horizon of decorrelated data."""
     rollout_steps: int = 64
     """Steps per environment per update: a batch of num_envs * rollout_steps = 4096 steps."""
+    lr0: float = field(default=1e-3, compare=False)
+    """l_B of eq. 14, l_C = l_B ((S_T - S_E) / S_T)^k (Table 2: 1e-3 or 1e-4)."""
+    k: float = field(default=2.0, compare=False)
+    """Exponent k of eq. 14 (Table 2: 2 or 3)."""
     epochs: int = 4
     """Passes over each batch (the common PPO default)."""
     minibatches: int = 4
     """Minibatches per epoch (1024 steps each)."""
-    gamma: float = 0.999
-    """Discount. Episodes are ~1200 steps and the reward that matters (R_f) comes at the end: with
-    0.99 it would be discounted by 1e-5 at the start; 0.999 keeps 0.3."""
     gae_lambda: float = 1.0
     """GAE lambda. 1 (Monte Carlo returns): the reward that matters comes at the end of a ~1200-step
     episode, and with 0.95 the advantages lean on a critic that cannot yet tell an escape from a
     capture (measured: 0.95 stayed captured, docs/training.md)."""
     clip_eps: float = 0.2
+    """Clip range of the probability ratio (the PPO paper's 0.2)."""
     vf_coef: float = 0.5
+    """Weight of the value loss."""
     ent_coef: float = 0.0
     """Entropy bonus; 0 because the log-std is learned and the rate limit already bounds actions."""
     max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
     bound_coef: float = 0.0
     """Weight of a penalty on the policy mean outside the action range [-1, 1]:
     bound_coef * mean(relu(|mean| - 1)^2) (the "bounds loss" of rl_games). The environment clips
@@ -58,8 +65,6 @@ class PPOConfig:
     vanish and the policy cannot leave the bang-bang corner (measured: the full pull, docs/training.md)."""
     normalize_obs: bool = True
     """Running mean/std normalisation of observations (stored in checkpoints)."""
-    reward_scale: float = 0.01
-    """Rewards are multiplied by this before learning: R_f is ~500-700, the per-step terms ~0.1-1."""
     init_log_std: float = 0.0
     """Initial log-std of the Gaussian policy (std 1: the full rate). Escaping needs hundreds of
     steps of sustained pull; with std 0.61 no variant we measured left the captured plateau within
@@ -72,56 +77,21 @@ class PPOConfig:
     30 m cliff (docs/training.md)."""
     anneal_fraction: float = 1.0
     """Fraction of total_steps over which the log-std anneals to final_log_std."""
-    final_weight: float = 1.0
-    """Weight of R_f (eq. 10) in the training reward."""
-    pe_weight: float = 0.01
-    """Weight of R_pe (eq. 13, rad/s). 0.01 = dt makes its sum the change of the LOS angle in rad;
-    at weight 1 its sum (~100x the angle's swing at the pass) outweighs R_f on the captured
-    plateau and PPO learned to dive (measured, docs/training.md)."""
-    pv_weight: float = 0.0
-    """Weight of R_pv (eq. 12, the virtual engagement). 0 by default: measured with the potential
-    form, PPO learned the crash dive (the held-command virtual flight escapes before the ground
-    while the real dive ends in it) or stayed captured; 0 also skips the virtual engagement, the
-    dominant cost of a step. Set it (and pv_mode) to train with the paper's full reward."""
-    pv_mode: str = "potential"
-    """How R_pv is formed when pv_weight > 0 (see evade.environment.env.PV_MODES)."""
 
     def __post_init__(self):
-        for name in ("total_steps", "num_envs", "rollout_steps", "epochs", "minibatches"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"ppo.{name} = {v!r} must be a positive integer")
-        if (self.num_envs * self.rollout_steps) % self.minibatches:
+        super().__post_init__()
+        if self.batch_size % self.minibatches:
             raise ValueError(f"ppo.minibatches = {self.minibatches} must divide num_envs * rollout_steps "
-                             f"= {self.num_envs * self.rollout_steps}")
-        if self.total_steps < self.batch_size:
-            raise ValueError(f"ppo.total_steps = {self.total_steps} is less than one batch ({self.batch_size})")
-        if self.pv_mode not in PV_MODES:
-            raise ValueError(f"ppo.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
-        if self.final_log_std is not None and not isinstance(self.final_log_std, (int, float)):
+                             f"= {self.batch_size}")
+        if self.final_log_std is not None and (not isinstance(self.final_log_std, (int, float))
+                                               or isinstance(self.final_log_std, bool)):
             raise ValueError(f"ppo.final_log_std = {self.final_log_std!r} must be a number or None")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
-        for name in ("final_weight", "pe_weight", "pv_weight"):
-            if not isinstance(getattr(self, name), (int, float)):
-                raise ValueError(f"ppo.{name} = {getattr(self, name)!r} must be a number")
-        for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0), ("clip_eps", 0.0, 1.0)):
+        for name in ("gae_lambda", "clip_eps"):
             v = getattr(self, name)
-            if not lo < v <= hi:
-                raise ValueError(f"ppo.{name} = {v!r} must be in ({lo}, {hi}]")
-
-    @property
-    def batch_size(self) -> int:
-        return self.num_envs * self.rollout_steps
-
-    @property
-    def num_updates(self) -> int:
-        return self.total_steps // self.batch_size
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["arch"] = list(self.arch)
-        return d
+            if not 0.0 < v <= 1.0:
+                raise ValueError(f"ppo.{name} = {v!r} must be in (0.0, 1.0]")
 
 
 class ObsNorm(NamedTuple):

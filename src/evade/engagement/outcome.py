@@ -1,0 +1,62 @@
+"""The objective, once: the escape verdict, the paper's ranking of outcomes and the final reward R_f.
+
+Everything that judges an engagement uses these: the simulator's `Outcome.escaped`, the training
+reward (evade.environment.env), the ES fitness and acceptance (evade.learners.es), the optimiser's
+constraint (evade.engagement.optimize), every table and every "best" selection. The one number they
+rest on, the capture radius R_c, is the scenario's `simulation.capture_radius_m` (scenario page,
+"The end of an engagement": 30 m); nothing here or elsewhere restates it.
+
+The verdict (scenario page): an engagement is escaped when its evasion distance (the distance at
+t_{n-1}, sampled at the 0.01 s steps) exceeds R_c and the EFV did not crash. A truncated engagement
+(still open at the time limit) is judged on its last step, as the scenario page reports it: the same
+rule for the simulator, the reward, the ES and the optimiser.
+
+The ranking (paper problem 8, "maximise the residual velocity subject to the evasion distance
+constraint"): an escape beats any capture, a capture beats a crash; among escapes the higher residual
+velocity wins, among the others the larger evasion distance.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Mapping
+
+import jax.numpy as jnp
+
+SPEED_GAIN = 10.0
+"""K_v of eq. 10 for an escape (0 otherwise)."""
+
+
+def escaped(evasion_distance_m, crashed, capture_radius_m):
+    """The verdict: evasion distance above R_c and no crash (arrays or scalars)."""
+    return (evasion_distance_m > capture_radius_m) & ~crashed
+
+
+def final_reward(o, capture_radius_m, speed_gain=SPEED_GAIN):
+    """R_f = K_v v_E(t_{n-1}) + K_d R_c (eq. 10) with K_v = `speed_gain` for an escape, else 0, and
+    K_d = clip(d / R_c, 0, 1) (eq. 11); 0 for a crash (scenario page, "The floor"). The paper writes
+    R_c = 30.0. `o` is an `Outcome` (or anything with its fields)."""
+    k_v = jnp.where(o.escaped, speed_gain, 0.0)
+    # d * (1 / R_c), not d / R_c: XLA turns a division by a constant into this product, so the reward
+    # has the same bits whether R_c is a compiled constant or data.
+    k_d = jnp.clip(o.evasion_distance_m * (1.0 / capture_radius_m), 0.0, 1.0)
+    return jnp.where(o.crashed, 0.0, k_v * o.residual_velocity_mps + k_d * capture_radius_m)
+
+
+def escape_velocity(o):
+    """The residual velocity of an escape, -inf otherwise: the quantity the ES maximises and compares
+    (an escape beats any non-escape, escapes by residual velocity)."""
+    return jnp.where(o.escaped, o.residual_velocity_mps, -jnp.inf)
+
+
+def rank(o: Mapping) -> tuple:
+    """The ranking as a sort key over an outcome dict (`evade simulate --json` keys): larger is better."""
+    is_escape = bool(o["escaped"])
+    return (is_escape, not bool(o.get("crashed", False)),
+            float(o["residual_velocity_mps"]) if is_escape else float(o["evasion_distance_m"]))
+
+
+def best(outcomes: Iterable[Mapping], key=None):
+    """The best of `outcomes` by `rank` (the first of equals), None if there are none; `key` maps an
+    item to its outcome dict when the items are not outcomes themselves."""
+    key = key or (lambda item: item)
+    return max(outcomes, key=lambda item: rank(key(item)), default=None)

@@ -1,0 +1,47 @@
+"""Writing files so that a crash never leaves a half-written one: the one atomic write of evade.
+
+Every table, checkpoint, figure and record goes through `atomic_write`: the data go to a temporary
+file beside the target (flushed and fsynced), which is then renamed over it. A rename within a folder
+is atomic on POSIX, so a reader sees the old file or the new one, never a mix, and a writer killed
+mid-write leaves only its temporary file, which the next write to the same path removes.
+
+This module sits below every layer (it imports nothing of evade): physics to CLI may use it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable
+
+
+def _temporary(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp{os.getpid()}")
+
+
+def _publish(tmp: Path, path: Path) -> Path:
+    tmp.replace(path)
+    for stale in path.parent.glob(f".{path.name}.tmp*"):  # left by a writer killed mid-write
+        stale.unlink(missing_ok=True)
+    return path
+
+
+def atomic_write(path: str | Path, data: str | bytes) -> Path:
+    """Write `data` (text as UTF-8, or bytes) to `path` atomically; the parent folder is created."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary(path)
+    with open(tmp, "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    return _publish(tmp, path)
+
+
+def atomic_write_with(path: str | Path, write: Callable[[Path], object]) -> Path:
+    """Atomically publish a file that `write(tmp_path)` produces (e.g. a figure's `savefig`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary(path)
+    write(tmp)
+    return _publish(tmp, path)

@@ -1,0 +1,177 @@
+"""The deterministic policy flight, once: a batch of engagements flown under a policy, each frozen at
+its end, in one compiled loop. Evaluation, the sweep's per-update evaluation, robustness, the ES
+candidates and reproduce all fly through here.
+
+A *policy* here maps a batch of observations (B, 8) to a batch of actions (B, 2). Three are built in:
+- `shared_policy(learner, params, norm)`: one agent's deterministic action (`learner.act`: PPO's and
+  SAC's clipped mean, DDPG's actor without noise) for every engagement of the batch, its forward
+  pass one batched matrix product (float32: its sums may round differently from a member's);
+- `member_policy(learner, params, norm)`: engagement i flown by member i of a batch of agents
+  (params and norm with a leading member axis), each forward pass its own matrix-vector products;
+- any other callable, e.g. the ES's candidates with their forward passes unrolled (evade.learners.es).
+
+`fly` runs a `lax.while_loop` until every engagement has ended (or `max_steps`), so it costs the
+longest flight's steps; `record` runs a `lax.scan` of `n_steps` and keeps every state (a trajectory).
+Both step the environment with `fold_in(key_i, t)`, the key only the observation noise of a
+randomised environment draws from (the dynamics are deterministic).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+import numpy as np
+
+from evade.engagement.scenario import Scenario
+from evade.engagement.simulate import Outcome, Trajectory, outcome_dict
+
+Policy = Callable[[jnp.ndarray], jnp.ndarray]
+
+
+def shared_policy(learner, params, norm) -> Policy:
+    """One agent's deterministic policy for every engagement of a batch."""
+    return jax.vmap(lambda obs: learner.act(params, norm, obs))
+
+
+def member_policy(learner, params, norm) -> Policy:
+    """Engagement i under member i's deterministic policy (params, norm: a leading member axis)."""
+    return lambda obs: jax.vmap(learner.act)(params, norm, obs)
+
+
+def _hold(done, old, new):
+    """`old` where the engagement had already ended before this step, else `new` (leading axis B)."""
+    return jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), old, new)
+
+
+def _advance(env, env_params, policy: Policy, keys):
+    """One step of every engagement of the batch; finished ones stay as they were."""
+    step = jax.vmap(env.step, in_axes=(0, 0, 0, None, None))
+
+    def advance(obs, state, last: Outcome, t):
+        step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, t)
+        obs2, state2, _, _, _, info = step(step_keys, state, policy(obs), env_params, False)
+        done = state.done
+        state2 = jax.tree_util.tree_map(lambda a, b: _hold(done, a, b), state, state2)
+        outcome = Outcome(*(_hold(done, a, info[k]) for k, a in zip(Outcome._fields, last)))
+        return _hold(done, obs, obs2), state2, outcome
+
+    return advance
+
+
+def _no_outcome(env, env_params, obs, state) -> Outcome:
+    """A placeholder outcome (zeros of the step's outcome shapes) before the first step: every
+    engagement takes at least one."""
+    one = jax.tree_util.tree_map(lambda x: x[0], state)
+    info = jax.eval_shape(lambda: env.step(jax.random.PRNGKey(0), one, jnp.zeros(2), env_params, False)[5])
+    return Outcome(*(jnp.zeros((obs.shape[0],) + info[k].shape, info[k].dtype) for k in Outcome._fields))
+
+
+def fly(env, env_params, policy: Policy, obs, state, keys, max_steps: int) -> Outcome:
+    """Fly a batch of engagements (leading axis B on obs, state and keys) to their ends: the outcome
+    of each (the `evade simulate --json` quantities). Not jitted: call it inside a jitted function."""
+    advance = _advance(env, env_params, policy, keys)
+
+    def body(carry):
+        obs, state, last, t = carry
+        return (*advance(obs, state, last, t), t + 1)
+
+    def live(carry):
+        return jnp.any(~carry[1].done) & (carry[3] < max_steps)
+
+    carry = (obs, state, _no_outcome(env, env_params, obs, state), jnp.zeros((), jnp.int32))
+    return jax.lax.while_loop(live, body, carry)[2]
+
+
+def record(env, env_params, policy: Policy, obs, state, keys, n_steps: int):
+    """`fly` for exactly n_steps steps, keeping the engagement state after every step:
+    (outcome, states with leading axes (n_steps, B)). Not jitted."""
+    advance = _advance(env, env_params, policy, keys)
+
+    def body(carry, t):
+        obs, state, last = advance(*carry, t)
+        return (obs, state, last), state.engagement
+
+    carry = (obs, state, _no_outcome(env, env_params, obs, state))
+    (_, _, outcome), states = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
+    return outcome, states
+
+
+def starts(env, env_params, batch: int):
+    """`batch` copies of the environment's reset from PRNGKey(0) (the scenario's engagement) and
+    their keys."""
+    keys = jnp.broadcast_to(jax.random.PRNGKey(0), (batch, 2))
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, env_params)
+    return obs, state, keys
+
+
+@partial(jax.jit, static_argnums=(0, 4))
+def fly_members(learner, env_params, params, norm, max_steps: int) -> Outcome:
+    """Every member of a batch of agents (params and norm with a leading member axis) through the
+    scenario's engagement, outcomes only (the sweep's per-update evaluation)."""
+    batch = jax.tree_util.tree_leaves(params)[0].shape[0]
+    obs, state, keys = starts(learner.env, env_params, batch)
+    return fly(learner.env, env_params, member_policy(learner, params, norm), obs, state, keys, max_steps)
+
+
+@partial(jax.jit, static_argnums=(0, 4))
+def record_agent(learner, env_params, params, norm, n_steps: int):
+    """One agent through the scenario's engagement, recorded: (initial engagement state, states of the
+    n_steps steps, outcome), without a batch axis. Flown as a batch of one member, so that its
+    forward passes are the matrix-vector products of `fly_members` and the two agree to the bit."""
+    obs, state, keys = starts(learner.env, env_params, 1)
+    params, norm = jax.tree_util.tree_map(lambda x: x[None], (params, norm))
+    outcome, states = record(learner.env, env_params, member_policy(learner, params, norm), obs, state, keys,
+                             n_steps)
+    first = jax.tree_util.tree_map(lambda x: x[0], state.engagement)
+    return first, jax.tree_util.tree_map(lambda x: x[:, 0], states), jax.tree_util.tree_map(lambda x: x[0], outcome)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def fly_engagements(learner, env, env_params, params, norm, keys, obs, state) -> Outcome:
+    """One agent through a batch of given engagements of `env` (their first observations and states,
+    e.g. a randomised environment's resets) to their ends; step t draws its observation noise from
+    fold_in(fold_in(key, 3), t) (the first observation's came from fold_in(key, 2))."""
+    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 3)
+    return fly(env, env_params, shared_policy(learner, params, norm), obs, state, keys,
+               env_params.engagement.max_steps)
+
+
+# --------------------------------------------------------------------------------------------------
+# Agents through the scenario's engagement: outcomes (`evade simulate --json` keys) and trajectories.
+
+
+def _outcomes(o: Outcome) -> list[dict]:
+    o = jax.device_get(o)
+    return [outcome_dict(Outcome(*(np.asarray(x)[i] for x in o))) for i in range(len(o.steps))]
+
+
+def evaluate_batch(learner, scenario: Scenario, params, norm, env_params=None) -> list[dict]:
+    """`evaluate_params` for a batch of policies (a leading member axis on params and norm), flown in
+    one compiled call: one outcome dict per member."""
+    env_params = learner.env.default_params(scenario) if env_params is None else env_params
+    return _outcomes(fly_members(learner, env_params, params, norm, scenario.config.max_steps))
+
+
+def evaluate_params(learner, scenario: Scenario, params, norm, env_params=None) -> dict:
+    """The deterministic policy's outcome (the `evade simulate --json` keys) from trained parameters
+    (`env_params`: the scenario's, passed to save recomputing them)."""
+    batched = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], (params, norm))
+    return evaluate_batch(learner, scenario, *batched, env_params)[0]
+
+
+def fly_agent(agent) -> Trajectory:
+    """One engagement under a loaded agent's (evade.learners.registry.Agent) deterministic policy,
+    without the virtual engagement (no reward is needed), recorded from t_0 to its end."""
+    scenario = agent.scenario
+    env_params = agent.learner.env.default_params(scenario)
+    initial, states, o = record_agent(agent.learner, env_params, agent.params, agent.obs_norm,
+                                             scenario.config.max_steps)
+    result = outcome_dict(Outcome(*(np.asarray(x) for x in jax.device_get(o))))
+    last = int(round(result["time_s"] / scenario.config.simulation.dt_s))
+    states = jax.tree_util.tree_map(
+        lambda first, rest: np.concatenate([np.asarray(first)[None], np.asarray(rest)])[: last + 1], initial, states)
+    return Trajectory(np.arange(last + 1) * scenario.config.simulation.dt_s, states, result)
