@@ -71,7 +71,7 @@ def main() -> None:
         batch = (sim.broadcast(s0, n), random_schedules(n))
         # Parameters shared by the batch (one scenario), or one copy per engagement (a sweep).
         for mode, params in (("shared", p), ("per_engagement", sim.broadcast(p, n))):
-            t_b, out_b = median_time(lambda: sim.fly_batch(params, *batch), args.repeats)
+            t_b, out_b = median_time(lambda: sim.fly_schedule_batch(params, *batch), args.repeats)
             steps = int(np.sum(np.asarray(out_b.steps)))
             rate = steps / t_b
             best = max(best, (rate, f"batch_{n}_{mode}"), key=lambda b: b[0])

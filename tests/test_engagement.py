@@ -424,7 +424,7 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
-@pytest.mark.parametrize("batched", [sim.run_batch, sim.fly_batch], ids=["run_batch", "fly_batch"])
+@pytest.mark.parametrize("batched", [sim.run_batch, sim.fly_schedule_batch], ids=["run_batch", "fly_schedule_batch"])
 def test_batch_equals_single_runs(scenario, batched):
     """A batch that differs in parameters (N' = 5 and 4, two calibrations) and in schedules gives
     each engagement's single-run outcome. Integers and flags exactly; floats to 1e-12 relative

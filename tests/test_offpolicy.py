@@ -17,8 +17,9 @@ import evade  # noqa: F401
 from evade.cli import main
 from evade.engagement.scenario import build_scenario
 from evade.environment.env import EscapeEnv
-from evade.experiments.compare import compare, plot_fig9
+from evade.experiments.compare import compare
 from evade.experiments.evaluation import fly_agent, load_agent, outcome_rank
+from evade.experiments.figures import plot_fig9
 from evade.experiments.training import RunError, train_run
 from evade.learners import checkpoint as ckpt
 from evade.learners import replay
@@ -377,4 +378,4 @@ def test_compare_of_finished_runs_writes_table_and_figure(tmp_path, scenario, ru
 def test_fig9_tolerates_a_run_without_episodes(tmp_path):
     empty = tmp_path / "episodes.csv"
     empty.write_text("episode,update,env_steps,evasion_distance_m,residual_velocity_mps,escaped\n")
-    assert plot_fig9(tmp_path / "f.png", {"sac": empty, "ddpg": tmp_path / "missing.csv"}).exists()
+    assert plot_fig9(tmp_path / "f.png", {"sac": empty, "ddpg": tmp_path / "missing.csv"}, 25.0).exists()

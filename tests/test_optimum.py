@@ -20,7 +20,7 @@ from evade.engagement import optimize as opt
 from evade.engagement import simulate as sim
 from evade.engagement.scenario import build_scenario
 from evade.engagement.schedule import Schedule
-from evade.experiments import optimum
+from evade.experiments import manoeuvres, optimum
 
 REDUCED = opt.OptimizeConfig(starts=6, block_steps=(100, 20), iterations=(40, 20), learning_rate=(0.08, 0.03),
                              polish_rounds=3)
@@ -40,7 +40,7 @@ def optima(scenario):
 
 @pytest.fixture(scope="module")
 def baselines(scenario):
-    return optimum.classical_baselines(scenario)
+    return manoeuvres.classical_manoeuvres(scenario)
 
 
 def test_fly_rates_is_the_simulator(scenario):
@@ -48,7 +48,7 @@ def test_fly_rates_is_the_simulator(scenario):
     the differentiable scan ends where simulate.run does, with the same discrete values."""
     p, s0, cfg = scenario.params, scenario.initial_state, scenario.config
     rates = jnp.zeros((2, REDUCED.horizon_steps, 2)).at[1, :, 0].set(1.0)
-    f = jax.device_get(opt.fly_batch(p, s0, rates, segment_steps=REDUCED.segment_steps))
+    f = jax.device_get(opt.fly_rates_batch(p, s0, rates, segment_steps=REDUCED.segment_steps))
     pull = Schedule((0.0,), (cfg.efv.alpha_limit_deg,), (cfg.initial.efv_heel_deg,))
     for i, schedule in enumerate((None, pull)):
         o = sim.fly(scenario, schedule).outcome
@@ -78,7 +78,7 @@ def test_a_rate_history_replays_exactly_as_a_schedule(scenario):
     n = REDUCED.horizon_steps
     t = np.arange(n)
     rates = np.stack([np.where(t < 1000, 1.0, -0.37), 0.6 * np.sin(t / 150.0)], axis=1)
-    f = jax.device_get(opt.fly_batch(p, s0, jnp.asarray(rates)[None], segment_steps=REDUCED.segment_steps))
+    f = jax.device_get(opt.fly_rates_batch(p, s0, jnp.asarray(rates)[None], segment_steps=REDUCED.segment_steps))
     steps = int(f.steps[0])
     cmds = np.asarray(jax.jit(opt.command_history)(p, s0, jnp.asarray(rates[:steps])))
     assert np.degrees(cmds[:, 0]).max() == pytest.approx(cfg.efv.alpha_limit_deg)  # the range clip was active
@@ -156,7 +156,7 @@ def test_gap_table_and_the_bound(tmp_path, optima, baselines):
     assert gap_mps == pytest.approx(6.5) and gap_pct == pytest.approx(650.0 / o["residual_velocity_mps"])
     with pytest.raises(optimum.OptimumError, match="beat the optimum"):
         optimum.write_gap_table(tmp_path, o, {"too good": dict(o, residual_velocity_mps=o["residual_velocity_mps"] + 1)})
-    md = optimum.write_baseline_table(tmp_path, baselines, o).read_text()
+    md = optimum.write_manoeuvre_table(tmp_path, baselines, o).read_text()
     assert all(f"| {b.name} |" in md for b in baselines) and "| optimum |" in md
 
 

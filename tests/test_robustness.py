@@ -19,7 +19,9 @@ from evade.environment import randomize
 from evade.environment.env import EscapeEnv, noisy_observation, observation
 from evade.environment.randomize import Domain
 from evade.experiments import robustness as rb
-from evade.experiments.evaluation import DOMAIN_FILENAME, Agent, evaluate_params, load_agent, write_run_domain
+from evade.learners import flight
+from evade.learners.flight import evaluate_params
+from evade.learners.registry import DOMAIN_FILENAME, Agent, load_agent, write_run_domain
 from evade.learners import checkpoint as ckpt
 from evade.learners.common import Schedule as LRSchedule
 from evade.learners.ppo import PPO, PPOConfig
@@ -178,7 +180,7 @@ def test_zero_width_sample_is_the_nominal_engagement(agent, scenario):
     params = env.default_params(scenario)
     keys = rb.sample_keys(3, N_SAMPLES)
     obs, states = rb._resets(env, keys, params)
-    plain = rb._fly(agent.learner, env, params, agent.params, agent.obs_norm, keys, obs, states)
+    plain = flight.fly_engagements(agent.learner, env, params, agent.params, agent.obs_norm, keys, obs, states)
     for k, v in plain._asdict().items():
         np.testing.assert_array_equal(o[k], np.asarray(v), err_msg=k)
     nominal = evaluate_params(agent.learner, scenario, agent.params, agent.obs_norm)

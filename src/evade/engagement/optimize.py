@@ -80,24 +80,39 @@ class OptimizeConfig:
     polish_rounds: int = 20
     """Rounds of `polish` on the better half of the starts after the last level."""
     seed: int = 0
+    """Seed of the random starts."""
 
     def __post_init__(self):
+        for name in ("starts", "horizon_steps", "segment_steps", "dual_every", "polish_rounds", "seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ValueError(f"{name} = {v!r} must be an integer")
+        for name in ("margin_m", "penalty", "initial_multiplier", "learning_rate"):
+            v = getattr(self, name)
+            if not all(isinstance(x, (int, float)) and np.isfinite(x) for x in (v if isinstance(v, tuple) else (v,))):
+                raise ValueError(f"{name} = {v!r} must be finite numbers")
         if self.starts < 1:
             raise ValueError(f"starts = {self.starts} must be >= 1")
         if self.horizon_steps < 1 or self.segment_steps < 1 or self.horizon_steps % self.segment_steps:
             raise ValueError(f"horizon_steps = {self.horizon_steps} must be a positive multiple of "
                              f"segment_steps = {self.segment_steps}")
         if not (len(self.block_steps) == len(self.iterations) == len(self.learning_rate)) or not self.block_steps:
-            raise ValueError("block_steps, iterations and learning_rate need one entry per level")
+            raise ValueError(f"iterations = {self.iterations}: block_steps, iterations and learning_rate need one "
+                             f"entry per level (block_steps = {self.block_steps}, learning_rate = {self.learning_rate})")
         for b in self.block_steps:
             if b < 1 or self.horizon_steps % b:
-                raise ValueError(f"block_steps {b} must divide horizon_steps = {self.horizon_steps}")
+                raise ValueError(f"block_steps = {self.block_steps}: {b} does not divide horizon_steps = "
+                                 f"{self.horizon_steps}")
         if any(i < 0 for i in self.iterations):
-            raise ValueError(f"iterations {self.iterations} must be >= 0")
+            raise ValueError(f"iterations = {self.iterations} must be >= 0")
         if self.polish_rounds < 0:
             raise ValueError(f"polish_rounds = {self.polish_rounds} must be >= 0")
-        if not self.penalty > 0 or not self.margin_m >= 0:
-            raise ValueError("penalty must be > 0 and margin_m >= 0")
+        if self.dual_every < 1:
+            raise ValueError(f"dual_every = {self.dual_every} must be >= 1")
+        if not self.penalty > 0:
+            raise ValueError(f"penalty = {self.penalty} must be > 0")
+        if not self.margin_m >= 0:
+            raise ValueError(f"margin_m = {self.margin_m} must be >= 0")
 
 
 class Flight(NamedTuple):
@@ -175,6 +190,13 @@ class Problem(NamedTuple):
     floor_enabled: jnp.ndarray
 
 
+def problem_of(params: EngagementParams, config: "OptimizeConfig") -> Problem:
+    """The constrained problem of a scenario: its capture radius R_c (evade.engagement.outcome) is the
+    escape test, R_c + margin the distance constraint's target."""
+    return Problem(jnp.asarray(params.capture_radius_m + config.margin_m), jnp.asarray(params.capture_radius_m),
+                   jnp.asarray(config.penalty), jnp.asarray(params.floor_enabled))
+
+
 def constraints(problem: Problem, f: Flight):
     """(g_d, g_h), each <= 0 when satisfied. The floor constraint is void when the floor is off."""
     g_d = problem.target_distance_m - f.evasion_distance_m
@@ -208,7 +230,8 @@ def loss_and_grad(params, initial, problem: Problem, rates, multipliers, segment
 
 
 @partial(jax.jit, static_argnames=("segment_steps",))
-def fly_batch(params, initial, rates, segment_steps: int) -> Flight:
+def fly_rates_batch(params, initial, rates, segment_steps: int) -> Flight:
+    """`fly_rates` over a batch of per-step command-rate histories (B, N, 2): one Flight per start."""
     return jax.vmap(lambda r: fly_rates(params, initial, r, segment_steps))(rates)
 
 
@@ -317,9 +340,7 @@ def optimize(params: EngagementParams, initial: EngagementState, config: Optimiz
     import time
 
     t0 = time.perf_counter()
-    capture_radius_m = params.capture_radius_m  # the scenario's R_c (evade.engagement.outcome)
-    problem = Problem(jnp.asarray(capture_radius_m + config.margin_m), jnp.asarray(capture_radius_m),
-                      jnp.asarray(config.penalty), jnp.asarray(params.floor_enabled))
+    problem = problem_of(params, config)
     n, b = config.horizon_steps, config.starts
     full = random_starts(jax.random.PRNGKey(config.seed), b, n)
     best = _Best(b, n)
@@ -328,7 +349,7 @@ def optimize(params: EngagementParams, initial: EngagementState, config: Optimiz
         if warm.ndim != 3 or warm.shape[1:] != (n, 2) or warm.shape[0] > b:
             raise OptimizeError(f"warm starts must be (W <= starts = {b}, {n}, 2) rates, got {tuple(warm.shape)}")
         full = full.at[: warm.shape[0]].set(warm)
-        ok = best.update(problem, warm, fly_batch(params, initial, warm, segment_steps=config.segment_steps))
+        ok = best.update(problem, warm, fly_rates_batch(params, initial, warm, segment_steps=config.segment_steps))
         if log:
             log(f"  {warm.shape[0]} warm start(s), {int(ok.sum())} feasible: best {best.top:.4f} m/s")
     lam = jnp.tile(jnp.asarray([config.initial_multiplier, 0.0]), (b, 1))
@@ -418,7 +439,7 @@ def polish(params, initial, problem: Problem, config: OptimizeConfig, best: _Bes
         trials = _directions(r[:n_top], jnp.asarray(gv), jnp.asarray(gd), jnp.asarray(d[:n_top]),
                              problem.target_distance_m, segment_steps=config.segment_steps)
         flat = trials.reshape(-1, *trials.shape[2:])
-        f = fly_batch(params, initial, flat, segment_steps=config.segment_steps)
+        f = fly_rates_batch(params, initial, flat, segment_steps=config.segment_steps)
         before = best.v[top].copy()
         best.update(problem, flat, f, index=np.repeat(top, len(POLISH_STEPS)))
         history.append(("polish", rnd, best.top, int(np.sum(best.v[top] > before))))

@@ -172,8 +172,10 @@ def run_batch(params: EngagementParams, initial: EngagementState, schedule: sche
     return jax.vmap(run, in_axes=(params_axis, 0, 0))(params, initial, schedule)
 
 
-def fly_batch(params: EngagementParams, initial: EngagementState, schedule: sched.CommandSchedule) -> Outcome:
-    """`run_batch` with the batch spread over all host devices."""
+def fly_schedule_batch(params: EngagementParams, initial: EngagementState,
+                       schedule: sched.CommandSchedule) -> Outcome:
+    """A batch of engagements, each flown under its own open-loop command schedule: `run_batch` with
+    the batch spread over all host devices."""
     batch = jnp.shape(initial.step)[0]
     return run_batch(*shard_batch((params, initial, schedule), batch))
 

@@ -22,18 +22,12 @@ import json
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from evade.experiments.paper import paper_tables
 from evade.experiments.tables import atomic_write, write_table
-
-ESCAPE_DISTANCE_M = 30.0
 
 DEFAULTS = {"ppo": (1e-3, 2.0), "sac": (3e-4, 0.0), "ddpg": (1e-3, 0.0)}
 """(l_B, k) of eq. 14 per learner: PPO the paper's best configuration (Table 5, no. 6); SAC and DDPG
 their algorithms' usual constant rates (SB3's defaults)."""
-
-COLORS = {"ppo": "tab:blue", "sac": "tab:orange", "ddpg": "tab:green"}
 
 
 class CompareError(ValueError):
@@ -162,7 +156,7 @@ def compare(out: Path, scenario, algos: list[str], steps: int = 3_500_000, seed:
         if r["env_steps"] != rows[0]["env_steps"] or r["seed"] != rows[0]["seed"]:
             log(f"note: {r['algo']} ran {r['env_steps']} steps with seed {r['seed']}, "
                 f"{rows[0]['algo']} {rows[0]['env_steps']} with seed {rows[0]['seed']}")
-    write_outputs(out, rows, dirs, window)
+    write_outputs(out, rows, dirs, window, scenario.config.simulation.capture_radius_m)
     for r in rows:
         wall = "wall time not recorded" if r["wall_s"] is None else f"{r['wall_s']:.0f} s"
         log(f"{r['algo']:>4}: best evaluation {r['evasion_distance_m']:.3f} m, {r['residual_velocity_mps']:.3f} m/s, "
@@ -171,7 +165,9 @@ def compare(out: Path, scenario, algos: list[str], steps: int = 3_500_000, seed:
     return {"rows": rows}
 
 
-def write_outputs(out: Path, rows: list[dict], dirs: dict[str, Path], window: int) -> None:
+def write_outputs(out: Path, rows: list[dict], dirs: dict[str, Path], window: int, capture_radius_m: float) -> None:
+    from evade.experiments.figures import plot_fig9
+
     head = paper_tables()["headline"]
     header = ["algo", "architecture", "seed", "env_steps", "episodes", "best_env_steps", "evasion_distance_m",
               "residual_velocity_mps", "escaped", "final_evasion_distance_m", "final_residual_velocity_mps",
@@ -183,45 +179,6 @@ def write_outputs(out: Path, rows: list[dict], dirs: dict[str, Path], window: in
     write_table(out / "comparison", header, table,
                 "PPO, SAC and DDPG: the best deterministic evaluation of each (an escape first, then the residual "
                 "velocity), its final one, and the training's wall time")
-    plot_fig9(out / "fig9.png", {r["algo"]: Path(dirs[r["algo"]]) / "episodes.csv" for r in rows}, window)
+    plot_fig9(out / "fig9.png", {r["algo"]: Path(dirs[r["algo"]]) / "episodes.csv" for r in rows}, capture_radius_m,
+              window)
     atomic_write(out / "summary.json", json.dumps({"rows": rows}, indent=1) + "\n")
-
-
-def moving_average(x: np.ndarray, window: int) -> np.ndarray:
-    w = min(window, len(x))
-    return np.convolve(x, np.ones(w) / w, "valid") if w else x
-
-
-def plot_fig9(path: Path, episodes: dict[str, Path], window: int = 20) -> Path:
-    """The paper's Fig. 9: (a) evasion distance and (b) residual velocity of every training episode,
-    the learners on one pair of axes each; faint the episodes, solid their moving average."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evade.experiments.figures import _save
-
-    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
-    for algo, csv_path in episodes.items():
-        if not Path(csv_path).exists():
-            continue
-        data = np.atleast_1d(np.genfromtxt(csv_path, delimiter=",", names=True))
-        if data.size == 0 or data.dtype.names is None:
-            continue
-        color = COLORS.get(algo)
-        for ax, key in zip(axes, ("evasion_distance_m", "residual_velocity_mps")):
-            ax.plot(data["episode"], data[key], color=color, lw=0.4, alpha=0.25)
-            w = min(window, data.size)
-            ax.plot(data["episode"][w - 1:], moving_average(data[key], w), color=color, lw=1.4,
-                    label=f"{algo.upper()} ({data.size} episodes)" if key == "evasion_distance_m" else None)
-    axes[0].axhline(ESCAPE_DISTANCE_M, color="k", lw=0.8, ls=":", label="30 m (escape)")
-    axes[0].set_ylabel("evasion distance (m)")
-    axes[0].set_title(f"(a) evasion distance per training episode (solid: moving average of {window})")
-    axes[1].set_ylabel("residual velocity (m/s)")
-    axes[1].set_title("(b) residual velocity per training episode")
-    axes[1].set_xlabel("training episode")
-    axes[0].legend(loc="best", fontsize=8)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    return _save(fig, Path(path))

@@ -1,5 +1,17 @@
-"""Figures of one engagement (PNG): 3D trajectories, relative distance against time (the paper's
-Fig. 4), and the commands and pursuer angles against time."""
+"""Every figure of evade (PNG), each written atomically through `save_figure`.
+
+- One engagement: 3D trajectories, relative distance against time (the paper's Fig. 4), and the
+  commands and pursuer angles against time (`plot_engagement`).
+- Training: the PPO sweep's curves (`plot_sweep_curves`, Fig. 9's PPO part) and PPO, SAC and DDPG on
+  one pair of axes (`plot_fig9`).
+- The ES refinement: the successful attempts (`plot_evolution`, Fig. 10), the PPO and refined agents'
+  commands (`plot_refined_commands`, Fig. 11) and the strategies at equal budgets (`plot_strategies`).
+- Robustness: evasion distance over initial range x aspect (`plot_heatmap`).
+
+Figures take the numbers they draw as arguments (the capture radius from the scenario, never a
+constant here); reading run folders is the caller's business, except the episodes.csv files of the
+training curves, which the plots read themselves.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from evade.engagement.simulate import Trajectory  # noqa: E402
+from evade.files import atomic_write_with  # noqa: E402
 
 
 def launch_coordinates(scenario, r_m: np.ndarray) -> np.ndarray:
@@ -22,13 +35,12 @@ def launch_coordinates(scenario, r_m: np.ndarray) -> np.ndarray:
     return (r_m - origin) @ axes
 
 
-def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+def save_figure(fig, path: str | Path) -> Path:
+    """Write `fig` to `path` as PNG (atomically: `evade.files.atomic_write_with`) and close it."""
+    try:
+        return atomic_write_with(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
 
 
 def plot_trajectories(scenario, traj: Trajectory, path: Path, title: str = "") -> Path:
@@ -46,7 +58,7 @@ def plot_trajectories(scenario, traj: Trajectory, path: Path, title: str = "") -
     ax.set_zlabel("height y_L (m)")
     ax.set_title(title or "Trajectories")
     ax.legend(loc="upper left")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_distance(traj: Trajectory, path: Path, capture_radius_m: float, title: str = "") -> Path:
@@ -65,7 +77,7 @@ def plot_distance(traj: Trajectory, path: Path, capture_radius_m: float, title: 
                    f"{traj.outcome['evasion_distance_m']:.3f} m")
     ax.set_title(title or "Relative distance")
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_commands(traj: Trajectory, path: Path, title: str = "") -> Path:
@@ -85,7 +97,7 @@ def plot_commands(traj: Trajectory, path: Path, title: str = "") -> Path:
     for a in (a1, a2):
         a.grid(alpha=0.3)
         a.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_engagement(scenario, traj: Trajectory, out_dir: Path, name: str, title: str = "") -> list[Path]:
@@ -97,3 +109,189 @@ def plot_engagement(scenario, traj: Trajectory, out_dir: Path, name: str, title:
         plot_distance(traj, out_dir / f"{name}_distance.png", radius, title),
         plot_commands(traj, out_dir / f"{name}_commands.png", title),
     ]
+
+
+# --------------------------------------------------------------------------------------------------
+# Training curves (the paper's Fig. 9).
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """The 'valid' moving average over `window` values (the whole series if it is shorter)."""
+    w = min(window, len(x))
+    return np.convolve(x, np.ones(w) / w, "valid") if w else x
+
+
+def _episodes(csv_path: Path):
+    """An episodes.csv as a structured array, or None when it is missing or holds no episode."""
+    if not Path(csv_path).exists():
+        return None
+    data = np.atleast_1d(np.genfromtxt(csv_path, delimiter=",", names=True))
+    return None if data.size == 0 or data.dtype.names is None else data
+
+
+def plot_sweep_curves(path: Path, curves: list[dict], capture_radius_m: float, window: int = 20,
+                      title: str = "") -> Path:
+    """Evasion distance and residual velocity per training episode, moving average over `window`
+    episodes, one line per curve (the paper's Fig. 9, PPO part). Each curve is a dict: `episodes`
+    (its episodes.csv), `label`, `group` (the colour: e.g. the architecture's index), `lr0` and `k`
+    (dashed below l_B = 1e-3, faint for k != 2). The dotted line is the capture radius."""
+    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    cmap = plt.get_cmap("tab10")
+    for c in curves:
+        data = _episodes(c["episodes"])
+        if data is None or data.size < 2:
+            continue
+        w = min(window, data.size)
+        style = dict(color=cmap(c["group"]), lw=0.9, ls="-" if c["lr0"] >= 1e-3 else "--",
+                     alpha=0.9 if c["k"] == 2 else 0.55)
+        for ax, key in zip(axes, ("evasion_distance_m", "residual_velocity_mps")):
+            ax.plot(data["episode"][w - 1:], moving_average(data[key], w), **style,
+                    label=c["label"] if key == "evasion_distance_m" else None)
+    axes[0].axhline(capture_radius_m, color="k", lw=0.8, ls=":")
+    axes[0].set_ylabel("evasion distance (m)")
+    axes[1].set_ylabel("residual velocity (m/s)")
+    axes[1].set_xlabel("training episode")
+    axes[0].set_title(title or f"PPO training curves (moving average of {window} episodes, seed 0)")
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=6, ncol=3, loc="upper left")
+    else:
+        axes[0].text(0.5, 0.5, "no finished training episode yet", transform=axes[0].transAxes, ha="center")
+    return save_figure(fig, path)
+
+
+LEARNER_COLORS = {"ppo": "tab:blue", "sac": "tab:orange", "ddpg": "tab:green"}
+
+
+def plot_fig9(path: Path, episodes: dict[str, Path], capture_radius_m: float, window: int = 20) -> Path:
+    """The paper's Fig. 9: (a) evasion distance and (b) residual velocity of every training episode,
+    the learners (name -> episodes.csv) on one pair of axes each; faint the episodes, solid their
+    moving average, dotted the capture radius."""
+    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    for algo, csv_path in episodes.items():
+        data = _episodes(csv_path)
+        if data is None:
+            continue
+        color = LEARNER_COLORS.get(algo)
+        for ax, key in zip(axes, ("evasion_distance_m", "residual_velocity_mps")):
+            ax.plot(data["episode"], data[key], color=color, lw=0.4, alpha=0.25)
+            w = min(window, data.size)
+            ax.plot(data["episode"][w - 1:], moving_average(data[key], w), color=color, lw=1.4,
+                    label=f"{algo.upper()} ({data.size} episodes)" if key == "evasion_distance_m" else None)
+    axes[0].axhline(capture_radius_m, color="k", lw=0.8, ls=":", label=f"{capture_radius_m:g} m (escape)")
+    axes[0].set_ylabel("evasion distance (m)")
+    axes[0].set_title(f"(a) evasion distance per training episode (solid: moving average of {window})")
+    axes[1].set_ylabel("residual velocity (m/s)")
+    axes[1].set_title("(b) residual velocity per training episode")
+    axes[1].set_xlabel("training episode")
+    axes[0].legend(loc="best", fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------------------------------
+# The ES refinement (the paper's Figs. 10 and 11).
+
+
+ANNOTATE_MAX = 15
+"""Successes up to this many are labelled with their evasion distance in Fig. 10."""
+
+
+def plot_evolution(record: list[dict], path: Path, title: str = "", attempts: int | None = None,
+                   paper: list[dict] | None = None, paper_attempts: int | None = None,
+                   paper_label: str = "paper") -> Path:
+    """The residual velocity of the successful attempts (dicts with `attempt`, `evasion_distance_m`,
+    `residual_velocity_mps`; attempt 0 the start) against their attempt index (Fig. 10), as a step
+    line of the best so far with a marker at each success, out to `attempts`. With `paper` (the
+    paper's record, e.g. Table 7, of `paper_attempts` attempts) the two side by side."""
+    fig, axes = plt.subplots(1, 2 if paper else 1, figsize=(11 if paper else 7, 4), squeeze=False)
+    series = [("evade" if paper else "", record, attempts)]
+    if paper:
+        series.append((paper_label, paper, paper_attempts))
+    for ax, (label, rows, total) in zip(axes[0], series):
+        x = [r["attempt"] for r in rows]
+        v = [r["residual_velocity_mps"] for r in rows]
+        end = max(total or x[-1], x[-1])
+        ax.step(x + [end], v + [v[-1]], where="post", color="tab:blue", lw=1)
+        ax.plot(x, v, "o", color="tab:blue", ms=4)
+        if len(rows) <= ANNOTATE_MAX:
+            for xi, vi, r in zip(x, v, rows):
+                ax.annotate(f"{r['evasion_distance_m']:.2f} m", (xi, vi), textcoords="offset points",
+                            xytext=(3, -10), fontsize=6, color="0.35")
+        ax.set_xscale("symlog", linthresh=10)
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.set_xlabel("attempt (0: the PPO agent)")
+        ax.set_ylabel("residual velocity (m/s)")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title or "Successful evolution attempts (Fig. 10)")
+    return save_figure(fig, path)
+
+
+def plot_refined_commands(start_traj: Trajectory, refined_traj: Trajectory, path: Path, title: str = "") -> Path:
+    """The EFV's commands (angle of attack, heel) under the PPO agent and the refined one (Fig. 11)."""
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for traj, label, style in ((start_traj, "PPO", {"color": "tab:gray", "ls": "--"}),
+                               (refined_traj, "ES-enhanced PPO", {"color": "tab:blue"})):
+        cmd = np.degrees(np.asarray(traj.states.efv_cmd))
+        o = traj.outcome
+        name = f"{label}: {o['evasion_distance_m']:.3f} m, {o['residual_velocity_mps']:.3f} m/s"
+        axes[0].plot(traj.t_s, cmd[:, 0], label=name, **style)
+        axes[1].plot(traj.t_s, cmd[:, 1], label=name, **style)
+    axes[0].set_ylabel("angle of attack command (deg)")
+    axes[1].set_ylabel("heel angle command (deg)")
+    axes[1].set_xlabel("time (s)")
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    axes[0].set_title(title or "Guidance commands, PPO and ES-enhanced PPO (Fig. 11)")
+    return save_figure(fig, path)
+
+
+def plot_strategies(path: Path, series: list[tuple[str, list[dict], int]]) -> Path:
+    """Best-so-far escaping residual velocity against evaluations, one step line per (strategy, its
+    successful attempts as in `plot_evolution`, its evaluations)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, rec, evaluations in series:
+        x = [a["attempt"] for a in rec] + [evaluations]
+        v = [a["residual_velocity_mps"] for a in rec]
+        ax.step(x, v + [v[-1]], where="post", label=label)
+    ax.set_xlabel("evaluations")
+    ax.set_ylabel("best escaping residual velocity (m/s)")
+    ax.set_title("Strategies at equal budgets: best so far")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------------------------------
+# Robustness.
+
+
+def plot_heatmap(path: Path, ranges_m: np.ndarray, aspects_deg: np.ndarray, distance_m: np.ndarray,
+                 crashed: np.ndarray, capture_radius_m: float, title: str = "") -> Path:
+    """Evasion distance over initial range x aspect (distance_m and crashed of shape (ranges, aspects)),
+    with the escape contour at the capture radius."""
+    from matplotlib.colors import TwoSlopeNorm
+
+    r = float(capture_radius_m)
+    fig, ax = plt.subplots(figsize=(7, 4.8))
+    # The colour scale turns at the capture radius: red captured, green escaped, whatever the extremes.
+    norm = TwoSlopeNorm(vmin=min(float(distance_m.min()), 0.0), vcenter=r, vmax=max(float(distance_m.max()), 2.0 * r))
+    mesh = ax.pcolormesh(ranges_m / 1000.0, aspects_deg, distance_m.T, shading="nearest", cmap="RdYlGn", norm=norm)
+    fig.colorbar(mesh, ax=ax, label="evasion distance (m)")
+    if distance_m.min() < r < distance_m.max():
+        cs = ax.contour(ranges_m / 1000.0, aspects_deg, distance_m.T, levels=[r], colors="black", linewidths=2)
+        ax.clabel(cs, fmt=f"{r:g} m")
+    else:
+        side = "escapes" if distance_m.min() > r else "is captured"
+        ax.text(0.02, 0.02, f"every cell {side}: no {r:g} m contour", transform=ax.transAxes,
+                fontsize=9, bbox={"facecolor": "white", "alpha": 0.8})
+    if crashed.any():
+        i, j = np.nonzero(crashed)
+        ax.scatter(ranges_m[i] / 1000.0, aspects_deg[j], marker="x", color="red", label="crash")
+        ax.legend(loc="upper right")
+    ax.set_xlabel("initial range (km)")
+    ax.set_ylabel("aspect (deg)")
+    ax.set_title(title or "evasion distance (other factors nominal)")
+    return save_figure(fig, path)

@@ -20,15 +20,15 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from evade.experiments.paper import paper_tables
+from evade.experiments.progress import Progress
 from evade.experiments.tables import atomic_write, write_table
 
 SEARCH_FILE = "search.msgpack"
@@ -54,11 +54,13 @@ class RefineRequest:
     """sigma of Table 3: the perturbation's standard deviation (or variance, see below)."""
     sigma_is_variance: bool = False
     """Read sigma as the variance, as Table 3 words it (std = sqrt(sigma))."""
-    acceptance: str = "sequential"
-    """How a generation's candidates are accepted (evade.learners.es.ACCEPTANCE_RULES)."""
-    strategy: str = "elitist"
-    """The paper's elitist search, or an evosax strategy (evade.learners.es.STRATEGIES)."""
+    acceptance: str = field(default="sequential", metadata={"choices": "evade.learners.es.ACCEPTANCE_RULES"})
+    """How a generation's candidates are accepted (docs/es.md): sequential, each candidate against the
+    best so far, in order; generation, the generation's best against the parent."""
+    strategy: str = field(default="elitist", metadata={"choices": "evade.learners.es.STRATEGIES"})
+    """The paper's elitist search, or an evosax strategy under the same never-worse archive."""
     seed: int = 0
+    """Seed of the search."""
 
     def __post_init__(self):
         from evade.learners.es import ACCEPTANCE_RULES, STRATEGIES
@@ -160,102 +162,7 @@ def write_record(out: Path, record: list[dict], title: str) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-# Figures.
-
-
-ANNOTATE_MAX = 15
-"""Successes up to this many are labelled with their evasion distance in Fig. 10."""
-
-
-def plot_evolution(record: list[dict], path: Path, title: str = "", attempts: int | None = None,
-                   paper: bool = False) -> Path:
-    """The residual velocity of the successful attempts against their attempt index (Fig. 10), as a
-    step line of the best so far with a marker at each success; with `paper`, Table 7's beside."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evade.experiments.figures import _save
-
-    fig, axes = plt.subplots(1, 2 if paper else 1, figsize=(11 if paper else 7, 4), squeeze=False)
-    series = [("evade" if paper else "", record, attempts)]
-    if paper:
-        p = paper_tables()["table7_es_record_setup8"]
-        series.append(("paper, Table 7 (setup 8)", p, 200 * 200))
-    for ax, (label, rows, total) in zip(axes[0], series):
-        x = [r["attempt"] for r in rows]
-        v = [r["residual_velocity_mps"] for r in rows]
-        end = max(total or x[-1], x[-1])
-        ax.step(x + [end], v + [v[-1]], where="post", color="tab:blue", lw=1)
-        ax.plot(x, v, "o", color="tab:blue", ms=4)
-        if len(rows) <= ANNOTATE_MAX:
-            for xi, vi, r in zip(x, v, rows):
-                ax.annotate(f"{r['evasion_distance_m']:.2f} m", (xi, vi), textcoords="offset points",
-                            xytext=(3, -10), fontsize=6, color="0.35")
-        ax.set_xscale("symlog", linthresh=10)
-        ax.ticklabel_format(axis="y", useOffset=False)
-        ax.set_xlabel("attempt (0: the PPO agent)")
-        ax.set_ylabel("residual velocity (m/s)")
-        ax.set_title(label)
-        ax.grid(alpha=0.3)
-    fig.suptitle(title or "Successful evolution attempts (Fig. 10)")
-    return _save(fig, path)
-
-
-def plot_commands(start_traj, refined_traj, path: Path, title: str = "") -> Path:
-    """The EFV's commands (angle of attack, heel) under the PPO agent and the refined one (Fig. 11)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evade.experiments.figures import _save
-
-    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
-    for traj, label, style in ((start_traj, "PPO", {"color": "tab:gray", "ls": "--"}),
-                               (refined_traj, "ES-enhanced PPO", {"color": "tab:blue"})):
-        cmd = np.degrees(np.asarray(traj.states.efv_cmd))
-        o = traj.outcome
-        name = f"{label}: {o['evasion_distance_m']:.3f} m, {o['residual_velocity_mps']:.3f} m/s"
-        axes[0].plot(traj.t_s, cmd[:, 0], label=name, **style)
-        axes[1].plot(traj.t_s, cmd[:, 1], label=name, **style)
-    axes[0].set_ylabel("angle of attack command (deg)")
-    axes[1].set_ylabel("heel angle command (deg)")
-    axes[1].set_xlabel("time (s)")
-    for a in axes:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    axes[0].set_title(title or "Guidance commands, PPO and ES-enhanced PPO (Fig. 11)")
-    return _save(fig, path)
-
-
-# --------------------------------------------------------------------------------------------------
 # One refinement.
-
-
-class _Progress:
-    """evals/s, ETA and the best so far, on stderr."""
-
-    def __init__(self, total: int, done: int, enabled: bool, prefix: str = ""):
-        self.total, self.done, self.enabled, self.prefix = total, done, enabled, prefix
-        self.rates: list[float] = []
-
-    def advance(self, evals: int, seconds: float, best: dict, successes: int, generation: int, generations: int):
-        self.done += evals
-        self.rates.append(evals / max(seconds, 1e-9))
-        if not self.enabled:
-            return
-        rate = float(np.median(self.rates[-5:]))
-        eta = (self.total - self.done) / rate if rate else float("inf")
-        print(f"\r{self.prefix}gen {generation:>4}/{generations}  {self.done:>7,}/{self.total:,} evals  "
-              f"{rate:6.1f} evals/s  ETA {eta:6.0f} s  best {best['evasion_distance_m']:7.3f} m "
-              f"{best['residual_velocity_mps']:8.4f} m/s (attempt {best['attempt']}, {successes} successes)",
-              end="", file=sys.stderr, flush=True)
-
-    def close(self):
-        if self.enabled:
-            print(file=sys.stderr, flush=True)
 
 
 def _outcome(o, i=None) -> dict:
@@ -380,7 +287,8 @@ def refine(out: Path, request: RefineRequest, chunk: int | None = None, devices:
 
     std = jnp.float32(request.std)
     total = G if stop_after_generations is None else min(G, stop_after_generations)
-    bar = _Progress(G * n, int(state.generation) * n, progress, progress_prefix)
+    bar = Progress(G * n, int(state.generation) * n, progress, unit="evals", prefix=progress_prefix,
+                   latest_label="best")
     while int(state.generation) < total:
         g = int(state.generation)
         t0 = time.perf_counter()
@@ -397,7 +305,8 @@ def refine(out: Path, request: RefineRequest, chunk: int | None = None, devices:
         ckpt.save(search_path, {"search": state, "strategy": es_state},
                   {"request": req, "generation": g + 1, "wall_s": wall})
         best = dict(_outcome(state.best_outcome), attempt=int(state.best_attempt))
-        bar.advance(n, dt, best, int(state.successes), g + 1, G)
+        bar.advance(n, dt, best, gen=f"{g + 1:>4}/{G}", successes=int(state.successes),
+                    best_attempt=best["attempt"])
     bar.close()
     if int(state.generation) < G:
         return {"out": str(out), "done": False, "generation": int(state.generation)}
@@ -428,8 +337,10 @@ def refine(out: Path, request: RefineRequest, chunk: int | None = None, devices:
              f"{' (variance)' if request.sigma_is_variance else ''}, {request.acceptance}, seed {request.seed}")
     write_record(out, record, f"Successful attempts (paper Table 7 analogue): {label}")
     if figures:
+        from evade.experiments.figures import plot_evolution, plot_refined_commands
+
         plot_evolution(record, out / "evolution.png", f"Successful attempts: {label}", attempts=evals)
-        plot_commands(start_traj, refined_traj, out / "commands.png")
+        plot_refined_commands(start_traj, refined_traj, out / "commands.png")
     atomic_write(out / "refine.json", json.dumps(summary, indent=1) + "\n")
     log(f"{out}: start {start['evasion_distance_m']:.4f} m / {start['residual_velocity_mps']:.4f} m/s -> best "
         f"{best['evasion_distance_m']:.4f} m / {best['residual_velocity_mps']:.4f} m/s (attempt {summary['best_attempt']}, "
@@ -565,9 +476,13 @@ def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "
                                  "paper_evasion_distance_m", "paper_residual_velocity_mps"], t7,
                 f"Table 7 analogue: successful attempts of our best setup ({best['name']}) beside the paper's "
                 f"(its setup 8)")
+    from evade.experiments.figures import plot_evolution, plot_refined_commands
+
+    p8 = next(r for r in paper_tables()["table6_es"] if r["index"] == 8)  # Table 7 is setup 8's record
     plot_evolution(record, out / "fig10.png", f"Successful attempts, setup {best['name']}",
-                   attempts=best["generations"] * best["candidates"], paper=True)
-    plot_commands(fly_agent(load_agent(agent)), fly_agent(load_agent(out / "best")), out / "fig11.png")
+                   attempts=best["generations"] * best["candidates"], paper=p7,
+                   paper_attempts=p8["generations"] * p8["candidates"], paper_label="paper, Table 7 (setup 8)")
+    plot_refined_commands(fly_agent(load_agent(agent)), fly_agent(load_agent(out / "best")), out / "fig11.png")
     summary = {"grid": "paper", "start": start, "best_setup": best["index"], "best": best["summary"]["best"],
                "setups": [{k: r[k] for k in ("index", "generations", "candidates", "sigma", "dir")}
                           | {k: r["summary"][k] for k in ("best", "successes", "better_than_initial", "wall_s",
@@ -613,32 +528,13 @@ def refine_sweep_strategies(out: Path, agent: str, generations: int, candidates:
                 f"Strategies at equal budgets (G={generations} x S={candidates}), start "
                 f"{start['evasion_distance_m']:.4f} m / {start['residual_velocity_mps']:.4f} m/s; the reported "
                 f"solution is the best escaping candidate ever evaluated")
-    _plot_strategies(out, results)
+    from evade.experiments.figures import plot_strategies
+
+    plot_strategies(out / "strategies.png", [(r["strategy"], record_rows(read_attempts(Path(r["dir"]) / "attempts.csv")),
+                                              r["summary"]["evaluations"]) for r in results])
     best = _copy_best(out, results)
     summary = {"grid": "strategies", "start": start, "best_strategy": best["strategy"],
                "rows": [dict(zip(header, r)) for r in rows]}
     atomic_write(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     log(f"strategies compared in {out / 'strategies.md'}")
     return summary
-
-
-def _plot_strategies(out: Path, results: list[dict]) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evade.experiments.figures import _save
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for r in results:
-        rec = record_rows(read_attempts(Path(r["dir"]) / "attempts.csv"))
-        x = [a["attempt"] for a in rec] + [r["summary"]["evaluations"]]
-        v = [a["residual_velocity_mps"] for a in rec]
-        ax.step(x, v + [v[-1]], where="post", label=r["strategy"])
-    ax.set_xlabel("evaluations")
-    ax.set_ylabel("best escaping residual velocity (m/s)")
-    ax.set_title("Strategies at equal budgets: best so far")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    return _save(fig, out / "strategies.png")

@@ -18,7 +18,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import re
 from functools import partial
 from pathlib import Path
@@ -43,7 +42,6 @@ DEFAULT_SAMPLES = 256
 DEFAULT_SEED = 1
 GRID_SHAPE = (11, 13)
 """Ranges x aspects of the heatmap's grid: every 100 m of 1.5-2.5 km, every 5 deg of -30..30 deg."""
-ESCAPE_RADIUS_M = 30.0  # the capture radius of the scenario page, the heatmap's contour
 
 DRAWN_COLUMNS = ("index", "range_m", "aspect_deg", "heading_deg", "efv_altitude_m", "efv_speed_mps",
                  "closing_speed_mps", "nav_ratio", "gravity_compensation", "pfv_lag_s", "obs_noise_std")
@@ -227,53 +225,6 @@ def _write_summary(stem: Path, summary: dict, title: str) -> list[Path]:
     return list(write_table(stem, ("quantity", "value"), rows, title=title))
 
 
-def _atomic_png(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    plt.close(fig)
-    tmp.replace(path)
-    return path
-
-
-def plot_heatmap(path: Path, ranges_m: np.ndarray, aspects_deg: np.ndarray, distance_m: np.ndarray,
-                 crashed: np.ndarray, title: str = "") -> Path:
-    """Evasion distance over initial range x aspect (distance_m and crashed of shape (ranges, aspects)),
-    with the 30 m escape contour."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from matplotlib.colors import TwoSlopeNorm
-
-    fig, ax = plt.subplots(figsize=(7, 4.8))
-    # The colour scale turns at 30 m: red captured, green escaped, whatever the grid's extremes.
-    norm = TwoSlopeNorm(vmin=min(float(distance_m.min()), 0.0), vcenter=ESCAPE_RADIUS_M,
-                        vmax=max(float(distance_m.max()), 2.0 * ESCAPE_RADIUS_M))
-    mesh = ax.pcolormesh(ranges_m / 1000.0, aspects_deg, distance_m.T, shading="nearest", cmap="RdYlGn", norm=norm)
-    fig.colorbar(mesh, ax=ax, label="evasion distance (m)")
-    if distance_m.min() < ESCAPE_RADIUS_M < distance_m.max():
-        cs = ax.contour(ranges_m / 1000.0, aspects_deg, distance_m.T, levels=[ESCAPE_RADIUS_M], colors="black",
-                        linewidths=2)
-        ax.clabel(cs, fmt=f"{ESCAPE_RADIUS_M:.0f} m")
-    else:
-        side = "escapes" if distance_m.min() > ESCAPE_RADIUS_M else "is captured"
-        ax.text(0.02, 0.02, f"every cell {side}: no {ESCAPE_RADIUS_M:.0f} m contour", transform=ax.transAxes,
-                fontsize=9, bbox={"facecolor": "white", "alpha": 0.8})
-    if crashed.any():
-        i, j = np.nonzero(crashed)
-        ax.scatter(ranges_m[i] / 1000.0, aspects_deg[j], marker="x", color="red", label="crash")
-        ax.legend(loc="upper right")
-    ax.set_xlabel("initial range (km)")
-    ax.set_ylabel("aspect (deg)")
-    ax.set_title(title or "evasion distance (other factors nominal)")
-    return _atomic_png(fig, path)
-
-
 def _agent(agent: Agent | str | Path) -> Agent:
     return agent if isinstance(agent, Agent) else load_agent(agent)
 
@@ -322,7 +273,10 @@ def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tupl
                                 f"Robustness grid of {agent.path}: {shape[0]} ranges x {shape[1]} aspects")
         distance = outcomes["evasion_distance_m"].reshape(shape)
         crashed = outcomes["crashed"].reshape(shape)
+        from evade.experiments.figures import plot_heatmap
+
         paths.append(plot_heatmap(out_dir / "heatmap.png", ranges_m, aspects_deg, distance, crashed,
+                                  agent.scenario.config.simulation.capture_radius_m,
                                   f"evasion distance, {agent.path.parent.name} (other factors nominal)"))
     return {"summary": summary, "rows": columns, "outcomes": outcomes, "paths": paths,
             "ranges_m": ranges_m, "aspects_deg": aspects_deg}

@@ -37,8 +37,6 @@ import numpy as np
 from evade.experiments.paper import paper_tables
 from evade.experiments.tables import atomic_write, write_table
 
-ESCAPE_DISTANCE_M = 30.0
-
 
 @dataclass(frozen=True)
 class Configuration:
@@ -69,16 +67,16 @@ def arch_name(arch: tuple[int, ...]) -> str:
 
 
 def run_group(group_dir: Path, progress: bool = True) -> dict:
-    """Train the members of `group_dir/spec.json` together, resuming from the group checkpoint."""
-    import jax
+    """Train the members of `group_dir/spec.json` together (`training.train_loop`, batched), resuming
+    from the group checkpoint; then write each member as a run of `evade train ppo`."""
     import jax.numpy as jnp
 
     from evade.engagement.config import ScenarioConfig
     from evade.engagement.scenario import build_scenario
     from evade.environment.env import EscapeEnv
-    from evade.experiments import evaluation, training
+    from evade.experiments import training
     from evade.learners import checkpoint as ckpt
-    from evade.learners.ppo import PPO, PPOConfig, Schedule, TrainState
+    from evade.learners.ppo import PPO, PPOConfig, Schedule
 
     group_dir = Path(group_dir)
     spec = json.loads((group_dir / "spec.json").read_text())
@@ -87,112 +85,26 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
     config = PPOConfig(**cfg)
     scenario = build_scenario(ScenarioConfig.from_dict(spec["scenario"]))
     env = EscapeEnv()
-    env_params = env.default_params(scenario)
     learner = PPO(config, env)
-    members = spec["members"]
-    schedules = Schedule(jnp.asarray([m["lr0"] for m in members], jnp.float32),
-                         jnp.asarray([m["k"] for m in members], jnp.float32))
-    keys = jnp.stack([jax.random.PRNGKey(m["seed"]) for m in members])
-    # The members step in lockstep: the refresh clock t is shared (a real branch, not a select).
-    axes = TrainState(0, 0, 0, 0, 0, 0, 0, None)
-    init_one = jax.jit(learner.init)
-
-    def init(keys, env_params, schedules):
-        """Each member initialised on its own, then stacked: a vmapped `init` of a three-layer
-        network never returned on this machine (jax 0.10.2, CPU; reproducible in a fresh process,
-        with or without the compile cache, one or two devices; two-layer networks and a single init
-        were fine), most likely the batched QR of the orthogonal initialiser."""
-        states = [init_one(keys[i], env_params, jax.tree_util.tree_map(lambda x, i=i: x[i], schedules))
-                  for i in range(len(members))]
-        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-        return stacked._replace(t=states[0].t)
-    chunk = jax.jit(jax.vmap(learner.train_chunk, in_axes=(axes, None, 0, None), out_axes=(axes, 0)), static_argnums=3)
-
-    template = init(keys, env_params, schedules)
-    jax.block_until_ready(template)
-    (group_dir / HEARTBEAT).touch()
-    ckpt_path = group_dir / ckpt.FILENAME
-    run_dirs = [Path(spec["runs_dir"]) / member_name(m["index"], m["seed"]) for m in members]
-    if ckpt_path.exists():
-        ts, saved = ckpt.restore(ckpt_path, template)
-        if saved.get("spec") != spec:
-            raise ckpt.CheckpointError(f"{ckpt_path} belongs to a different sweep request")
-        rows = [training._read_episodes(d / "episodes.csv", int(ts.update[0])) for d in run_dirs]
-        wall_before = float(saved.get("wall_s", 0.0))
-    else:
-        ts, rows = template, [[] for _ in members]
-        wall_before = 0.0
-    for d in run_dirs:
-        d.mkdir(parents=True, exist_ok=True)
-
-    every = int(spec["checkpoint_every"])
-    eval_every = int(spec.get("eval_every", 0))
-    metas = [training._meta(config, Schedule(jnp.float32(m["lr0"]), jnp.float32(m["k"])), m["seed"], scenario, env)
-             for m in members]
-    if ckpt_path.exists():
-        evals = [training._read_evaluations(d / training.EVALUATIONS_FILENAME, int(ts.update[0])) for d in run_dirs]
-    else:
-        evals = [[] for _ in members]
-    best = [max(e, key=evaluation.outcome_rank, default=None) for e in evals]
-    pending_best: dict[int, tuple] = {}  # member -> (state, row): saved with the next checkpoint
-
-    def member_state(ts, i):
-        return TrainState(*[f if name == "t" else jax.tree_util.tree_map(lambda x, i=i: x[i], f)
-                            for name, f in zip(TrainState._fields, ts)])
-
-    total = config.num_updates
-    bar = training._Progress(total * config.batch_size * len(members), int(ts.update[0]) * config.batch_size * len(members),
-                             progress)
-    t_start = time.perf_counter()
-    while int(ts.update[0]) < total:
-        done_before = int(ts.update[0])
-        n = min(every - done_before % every, total - done_before)
-        if eval_every:
-            n = min(n, eval_every - done_before % eval_every)
-        t0 = time.perf_counter()
-        ts, metrics = chunk(ts, env_params, schedules, n)
-        metrics = jax.device_get(metrics)
-        update = int(ts.update[0])
-        for i in range(len(members)):
-            mine = {k: v[i] for k, v in metrics.items()}
-            rows[i] += training._episode_rows(mine, done_before, config.batch_size, rows[i][-1][0] if rows[i] else 0)
-        if eval_every and (update % eval_every == 0 or update == total):
-            outcomes = evaluation.evaluate_batch(learner, scenario, ts.params, ts.obs_norm, env_params)
-            for i, o in enumerate(outcomes):
-                row = {"update": update, "env_steps": update * config.batch_size,
-                       **{k: o[k] for k in training.EVALUATION_COLUMNS[2:]}}
-                evals[i].append(row)
-                if best[i] is None or evaluation.outcome_rank(row) > evaluation.outcome_rank(best[i]):
-                    best[i] = row
-                    pending_best[i] = (member_state(ts, i), row)
-        if update % every == 0 or update == total:
-            # Members' files first, then the group checkpoint: a kill between them redoes this chunk.
-            for i, d in enumerate(run_dirs):
-                training._write_episodes(d / "episodes.csv", rows[i])
-                if eval_every:
-                    training._write_evaluations(d / training.EVALUATIONS_FILENAME, evals[i])
-            for i, (state, row) in pending_best.items():
-                ckpt.save(run_dirs[i] / training.BEST_FILENAME, state,
-                          {"run": metas[i], "update": row["update"], "env_steps": row["env_steps"], "evaluation": row})
-            pending_best.clear()
-            ckpt.save(ckpt_path, ts, {"spec": spec, "update": update,
-                                      "wall_s": round(wall_before + time.perf_counter() - t_start, 3)})
-            (group_dir / HEARTBEAT).touch()
-        latest = max((r[-1] for r in rows if r), key=lambda r: r[2], default=None)
-        bar.advance(n * config.batch_size * len(members), time.perf_counter() - t0, latest)
-    bar.close()
-
+    members = []
+    for m in spec["members"]:
+        schedule = Schedule(jnp.float32(m["lr0"]), jnp.float32(m["k"]))
+        members.append(training.Member(Path(spec["runs_dir"]) / member_name(m["index"], m["seed"]), schedule,
+                                       m["seed"], training._meta(config, schedule, m["seed"], scenario, env)))
+    result = training.train_loop(learner, scenario, members, group_dir / ckpt.FILENAME, {"spec": spec},
+                                 batched=True, checkpoint_every=int(spec["checkpoint_every"]),
+                                 eval_every=int(spec.get("eval_every", 0)) or None, progress=progress,
+                                 heartbeat=group_dir / HEARTBEAT)
+    ts, wall_s = result["state"], result["wall_s"]
     # Every member as a run of `evade train ppo`; its wall time is its share of the group's.
-    wall_s = wall_before + time.perf_counter() - t_start
-    for i, d in enumerate(run_dirs):
-        mine = member_state(ts, i)
-        atomic_write(d / "run.json", json.dumps(metas[i], indent=1) + "\n")
-        ckpt.save(d / ckpt.FILENAME, mine, {"run": metas[i], "update": int(mine.update),
-                                            "env_steps": int(mine.update) * config.batch_size,
-                                            "wall_s": round(wall_s / len(members), 3),
-                                            "wall_s_note": f"the group's wall time / {len(members)} members"})
+    for i, m in enumerate(members):
+        mine = training.member_state(ts, i)
+        ckpt.save(m.out / ckpt.FILENAME, mine, {"run": m.meta, "update": int(mine.update),
+                                                "env_steps": int(mine.update) * config.batch_size,
+                                                "wall_s": round(wall_s / len(members), 3),
+                                                "wall_s_note": f"the group's wall time / {len(members)} members"})
     done = {"wall_s": round(wall_s, 1), "members": len(members),
-            "env_steps": int(ts.update[0]) * config.batch_size * len(members),
+            "env_steps": result["updates"] * config.batch_size * len(members),
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
     atomic_write(group_dir / "done.json", json.dumps(done, indent=1) + "\n")
     return done
@@ -246,7 +158,8 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
     whose `arch` is replaced per group. A worker with no heartbeat for `stall_timeout_s` (it covers
     the first compilation) is restarted from its checkpoint. Every `eval_every` updates (0: never)
     each member's deterministic policy is flown (all members in one batched call); a member's result
-    is its best evaluation (the paper's objective, `outcome_rank`) and its `best.msgpack` that state."""
+    is its best evaluation (the paper's objective, evade.engagement.outcome.rank) and its `best.msgpack`
+    that state."""
     out = Path(out)
     if seeds < 1:
         raise SweepError(f"--seeds {seeds} must be >= 1")
@@ -298,7 +211,8 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
 def evaluate_members(out: Path, grid: list[Configuration], seeds: int) -> list[dict]:
     """Each member's result: its best evaluated state (`best.msgpack`) when it was evaluated while
     training, flown again here, beside its final state's outcome."""
-    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
     from evade.experiments.training import BEST_FILENAME
     from evade.learners import checkpoint as ckpt
 
@@ -329,6 +243,7 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
     header = list(rows[0].keys())
     write_table(out / "members", header, [[r[h] for h in header] for r in rows], "PPO sweep: every member")
     paper = {r["index"]: r for r in paper_tables()["table5_ppo"]}
+    paper_radius_m = paper_tables()["headline"]["capture_radius_m"]  # the paper's verdict, by its own R_c
     t5 = []
     for c in grid:
         mine = [r for r in rows if r["index"] == c.index]
@@ -337,7 +252,7 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
                    _mean_std([r["evasion_distance_m"] for r in mine]), _mean_std([r["residual_velocity_mps"] for r in mine]),
                    f"{sum(r['escaped'] for r in mine)}/{len(mine)}",
                    p.get("evasion_distance_m", ""), p.get("residual_velocity_mps", ""),
-                   "" if not p else ("yes" if p["evasion_distance_m"] > ESCAPE_DISTANCE_M else "no")])
+                   "" if not p else ("yes" if p["evasion_distance_m"] > paper_radius_m else "no")])
     header5 = ["index", "architecture", "activation", "k", "lr0", "steps", "evasion_distance_m", "residual_velocity_mps",
                "escaped", "paper_evasion_distance_m", "paper_residual_velocity_mps", "paper_escaped"]
     write_table(out / "table5", header5, t5,
@@ -360,7 +275,10 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
                "wall_s": round(sum(g["wall_s"] for g in groups.values()), 1),
                "peak_rss_mib": max(g["peak_rss_mib"] for g in groups.values())}
     atomic_write(out / "best.json", json.dumps(summary, indent=1) + "\n")
-    plot_curves(out, grid, seeds)
+    from evade.experiments.figures import plot_sweep_curves
+
+    radius_m = json.loads((out / "sweep.json").read_text())["scenario"]["simulation"]["capture_radius_m"]
+    plot_sweep_curves(out / "training_curves.png", training_curves(out, grid), radius_m)
     if best:
         log(f"best: configuration {best['index']} seed {best['seed']}: evasion {best['evasion_distance_m']:.3f} m, "
             f"residual {best['residual_velocity_mps']:.3f} m/s -> {out / 'best'}")
@@ -370,43 +288,13 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
     return summary
 
 
-def plot_curves(out: Path, grid, seeds: int, window: int = 20) -> Path:
-    """Evasion distance and residual velocity per training episode, moving average over `window`
-    episodes, seed 0 of every configuration (the paper's Fig. 9, PPO part)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evade.experiments.figures import _save
-
-    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
-    cmap = plt.get_cmap("tab10")
-    # Cheapest architectures first (weights per layer pair), so that results come early.
+def training_curves(out: Path, grid) -> list[dict]:
+    """Seed 0 of every configuration as a curve of `figures.plot_sweep_curves` (Fig. 9, PPO part):
+    coloured by architecture, cheapest first."""
     archs = sorted(dict.fromkeys(c.arch for c in grid), key=lambda a: sum(x * y for x, y in zip(a, a[1:])))
-    for c in grid:
-        path = out / "runs" / member_name(c.index, 0) / "episodes.csv"
-        if not path.exists():
-            continue
-        data = np.genfromtxt(path, delimiter=",", names=True)
-        if data.size < 2:
-            continue
-        kernel = np.ones(min(window, data.size)) / min(window, data.size)
-        style = dict(color=cmap(archs.index(c.arch)), lw=0.9,
-                     ls="-" if c.lr0 >= 1e-3 else "--", alpha=0.9 if c.k == 2 else 0.55)
-        for ax, key in zip(axes, ("evasion_distance_m", "residual_velocity_mps")):
-            ax.plot(data["episode"][kernel.size - 1:], np.convolve(data[key], kernel, "valid"), **style,
-                    label=f"{c.index}: {arch_name(c.arch)} lr0 {c.lr0:g} k {c.k:g}" if key == "evasion_distance_m" else None)
-    axes[0].axhline(ESCAPE_DISTANCE_M, color="k", lw=0.8, ls=":")
-    axes[0].set_ylabel("evasion distance (m)")
-    axes[1].set_ylabel("residual velocity (m/s)")
-    axes[1].set_xlabel("training episode")
-    axes[0].set_title(f"PPO training curves (moving average of {window} episodes, seed 0)")
-    if axes[0].get_legend_handles_labels()[0]:
-        axes[0].legend(fontsize=6, ncol=3, loc="upper left")
-    else:
-        axes[0].text(0.5, 0.5, "no finished training episode yet", transform=axes[0].transAxes, ha="center")
-    return _save(fig, out / "training_curves.png")
+    return [{"episodes": out / "runs" / member_name(c.index, 0) / "episodes.csv", "group": archs.index(c.arch),
+             "lr0": c.lr0, "k": c.k, "label": f"{c.index}: {arch_name(c.arch)} lr0 {c.lr0:g} k {c.k:g}"}
+            for c in grid]
 
 
 def main(argv: list[str]) -> int:

@@ -25,6 +25,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,15 +33,19 @@ import numpy as np
 
 from evade.engagement.scenario import Scenario
 from evade.environment.env import EscapeEnv
-from evade.experiments.evaluation import algo_name, evaluate_params, outcome_rank
-from evade.experiments.tables import atomic_write
+from evade.engagement import outcome as objective
+from evade.files import atomic_write
+from evade.learners import flight
 from evade.learners import checkpoint as ckpt
 from evade.learners.common import Schedule
 from evade.learners.ppo import PPO, PPOConfig
+from evade.learners.registry import algo_name
 
 EPISODE_COLUMNS = ("episode", "update", "env_steps", "evasion_distance_m", "residual_velocity_mps", "escaped")
 EVALUATION_COLUMNS = ("update", "env_steps", "evasion_distance_m", "residual_velocity_mps", "escaped", "crashed")
 BEST_FILENAME = "best.msgpack"
+EPISODES_FILENAME = "episodes.csv"
+RUN_FILENAME = "run.json"
 EVALUATIONS_FILENAME = "evaluations.csv"
 
 
@@ -111,80 +116,196 @@ def _write_evaluations(path: Path, rows: list[dict]) -> None:
     atomic_write(path, "\n".join(lines) + "\n")
 
 
+def _member_axes(state):
+    """vmap axes of a batched training state: every field on the member axis but PPO's refresh clock
+    `t`, which the members share (a real branch of the compiled step, not a select)."""
+    return type(state)(*[None if name == "t" else 0 for name in state._fields])
+
+
+def member_state(state, i: int):
+    """Member i's state out of a batched one."""
+    return type(state)(*[f if name == "t" else jax.tree_util.tree_map(lambda x, i=i: x[i], f)
+                         for name, f in zip(state._fields, state)])
+
+
 @functools.lru_cache(maxsize=8)
-def compiled(learner):
+def compiled(learner, batched: bool = False):
     """The learner's jitted `init` and `train_chunk` (n static), kept per learner configuration so that
-    runs of the same configuration in one process (a resume, a comparison, tests) compile once."""
-    return jax.jit(learner.init), jax.jit(learner.train_chunk, static_argnums=3)
+    runs of the same configuration in one process (a resume, a comparison, tests) compile once.
+
+    batched: `init` takes a list of member keys and schedules and returns their states stacked on a
+    leading member axis; `train_chunk` is vmapped over that axis. Members are initialised one by one:
+    a vmapped `init` of a three-layer network never returned on this machine (jax 0.10.2, CPU;
+    reproducible in a fresh process, with or without the compile cache; two-layer networks and a
+    single init were fine), most likely the batched QR of the orthogonal initialiser."""
+    init_one = jax.jit(learner.init)
+    chunk_one = jax.jit(learner.train_chunk, static_argnums=3)
+    if not batched:
+        return init_one, chunk_one
+
+    def init(keys, env_params, schedules):
+        states = [init_one(key, env_params, jax.tree_util.tree_map(lambda x, i=i: x[i], schedules))
+                  for i, key in enumerate(keys)]
+        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+        return stacked._replace(t=states[0].t) if "t" in stacked._fields else stacked
+
+    cache = {}
+
+    def chunk(ts, env_params, schedules, n):
+        if "f" not in cache:
+            axes = _member_axes(ts)
+            cache["f"] = jax.jit(jax.vmap(learner.train_chunk, in_axes=(axes, None, 0, None), out_axes=(axes, 0)),
+                                 static_argnums=3)
+        return cache["f"](ts, env_params, schedules, n)
+
+    return init, chunk
+
+
+class Member(NamedTuple):
+    """One run of a training loop: its directory, eq. 14 schedule (scalars), seed and run metadata."""
+
+    out: Path
+    schedule: Schedule
+    seed: int
+    meta: dict
+
+
+def train_loop(learner, scenario: Scenario, members: list[Member], state_path: Path, request: dict, *,
+               batched: bool, checkpoint_every: int = 10, eval_every: int | None = None, progress: bool = True,
+               stop_after_updates: int | None = None, heartbeat: Path | None = None) -> dict:
+    """The one training loop of evade: `evade train` (one member, its state in its own run directory)
+    and a sweep group (several members of one learner configuration in lockstep, `batched`, their
+    stacked state in the group's checkpoint) both run here.
+
+    Chunks of updates run compiled; after each, every member's finished episodes go to its
+    episodes.csv. Every `eval_every` updates (and after the last) each member's deterministic policy
+    is flown (evade.learners.flight; all members in one call) and ranked by the paper's objective
+    (evade.engagement.outcome.rank): a new best goes to the member's best.msgpack. Every
+    `checkpoint_every` updates (and at the end) the members' files are written first, then the state
+    checkpoint at `state_path` with `request` in its metadata: a kill between the two redoes the chunk,
+    and a resume (the checkpoint exists) continues bitwise where the run stopped. `stop_after_updates`
+    ends early (tests of resume); `heartbeat` is touched after the first compile and every checkpoint
+    (the sweep's watchdog reads it)."""
+    config = learner.config
+    env_params = learner.env.default_params(scenario)
+    init, chunk = compiled(learner, batched)
+    if batched:
+        schedule = Schedule(jnp.asarray([m.schedule.lr0 for m in members], jnp.float32),
+                            jnp.asarray([m.schedule.k for m in members], jnp.float32))
+        template = init([jax.random.PRNGKey(m.seed) for m in members], env_params, schedule)
+    else:
+        (member,) = members
+        schedule = member.schedule
+        template = init(jax.random.PRNGKey(member.seed), env_params, schedule)
+    jax.block_until_ready(template)
+    if heartbeat is not None:
+        heartbeat.touch()
+
+    def updates(ts) -> int:
+        return int(ts.update[0]) if batched else int(ts.update)
+
+    def state_of(ts, i):
+        return member_state(ts, i) if batched else ts
+
+    if state_path.exists():
+        ts, saved = ckpt.restore(state_path, template)
+        for key, value in request.items():
+            if saved.get(key) != value:
+                raise ckpt.CheckpointError(_differs(state_path, key, saved.get(key), value))
+        done = updates(ts)
+        rows = [_read_episodes(m.out / EPISODES_FILENAME, done) for m in members]
+        evals = [_read_evaluations(m.out / EVALUATIONS_FILENAME, done) for m in members]
+        wall_s = float(saved.get("wall_s", 0.0))
+    else:
+        ts, wall_s = template, 0.0
+        rows, evals = [[] for _ in members], [[] for _ in members]
+    for m in members:
+        m.out.mkdir(parents=True, exist_ok=True)
+        if not (m.out / RUN_FILENAME).exists():
+            atomic_write(m.out / RUN_FILENAME, json.dumps(m.meta, indent=1) + "\n")
+    best = [objective.best(e) for e in evals]
+    pending_best: dict[int, tuple] = {}  # member -> (state, row): saved with the next checkpoint
+
+    total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
+    steps = config.batch_size * len(members)
+    bar = _Progress(config.num_updates * steps, updates(ts) * steps, progress)
+    while updates(ts) < total:
+        first = updates(ts)
+        n = min(checkpoint_every - first % checkpoint_every, total - first)
+        if eval_every:
+            n = min(n, eval_every - first % eval_every)
+        t0 = time.perf_counter()
+        ts, metrics = chunk(ts, env_params, schedule, n)
+        metrics = jax.device_get(metrics)
+        update = updates(ts)
+        for i in range(len(members)):
+            mine = {k: v[i] for k, v in metrics.items()} if batched else metrics
+            rows[i] += _episode_rows(mine, first, config.batch_size, rows[i][-1][0] if rows[i] else 0)
+        if eval_every and (update % eval_every == 0 or update == config.num_updates):
+            if batched:
+                outcomes = flight.evaluate_batch(learner, scenario, ts.params, ts.obs_norm, env_params)
+            else:
+                outcomes = [flight.evaluate_params(learner, scenario, ts.params, getattr(ts, "obs_norm", None),
+                                                   env_params)]
+            for i, o in enumerate(outcomes):
+                row = {"update": update, "env_steps": update * config.batch_size,
+                       **{k: o[k] for k in EVALUATION_COLUMNS[2:]}}
+                evals[i].append(row)
+                if best[i] is None or objective.rank(row) > objective.rank(best[i]):
+                    best[i] = row
+                    pending_best[i] = (state_of(ts, i), row)
+        if update % checkpoint_every == 0 or update == total:
+            for i, m in enumerate(members):
+                _write_episodes(m.out / EPISODES_FILENAME, rows[i])
+                if eval_every:
+                    _write_evaluations(m.out / EVALUATIONS_FILENAME, evals[i])
+            for i, (state, row) in pending_best.items():
+                ckpt.save(members[i].out / BEST_FILENAME, state,
+                          {"run": members[i].meta, "update": row["update"], "env_steps": row["env_steps"],
+                           "evaluation": row})
+            pending_best.clear()
+            elapsed = wall_s + time.perf_counter() - t0
+            ckpt.save(state_path, ts, {**request, "update": update, "env_steps": update * config.batch_size,
+                                       "wall_s": round(elapsed, 3)})
+            if heartbeat is not None:
+                heartbeat.touch()
+        seconds = time.perf_counter() - t0  # the chunk, its evaluation and its files
+        wall_s += seconds
+        latest = max((r[-1] for r in rows if r), key=lambda r: r[2], default=None)
+        bar.advance(n * steps, seconds, latest)
+    bar.close()
+    return {"state": ts, "updates": updates(ts), "episodes": [len(r) for r in rows], "wall_s": wall_s,
+            "best": best, "evaluations": evals}
+
+
+def _differs(path: Path, key: str, saved, asked) -> str:
+    if key == "run" and isinstance(saved, dict) and isinstance(asked, dict):
+        diff = sorted(k for k in asked if saved.get(k) != asked[k])
+        return (f"{path} was trained with different settings ({', '.join(diff)}); "
+                f"resume it with the same flags or choose another --out")
+    return f"{path} belongs to a different request ({key}); choose another --out"
 
 
 def train_run(out: Path, learner, scenario: Scenario, schedule: Schedule, seed: int, resume: bool = False,
               checkpoint_every: int = 10, progress: bool = True, stop_after_updates: int | None = None,
               eval_every: int | None = None) -> dict:
-    """Train `learner` (PPO, SAC or DDPG) into `out`, or continue the run there with `resume`.
+    """Train `learner` (PPO, SAC or DDPG) into `out`, or continue the run there with `resume`
+    (`train_loop` with one member whose state checkpoint is its own `checkpoint.msgpack`).
     `eval_every` (updates) flies the deterministic policy as it trains (evaluations.csv, best.msgpack);
     `stop_after_updates` ends early (for tests of resume)."""
     out = Path(out)
-    env = learner.env
-    config = learner.config
-    env_params = env.default_params(scenario)
-    meta = _meta(config, schedule, seed, scenario, env, algo_name(learner))
+    meta = _meta(learner.config, schedule, seed, scenario, learner.env, algo_name(learner))
     ckpt_path = out / ckpt.FILENAME
-    episodes_path = out / "episodes.csv"
-    evals_path = out / EVALUATIONS_FILENAME
-
     if ckpt_path.exists() and not resume:
         raise RunError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     if not ckpt_path.exists() and resume and out.exists() and any(out.iterdir()):
         raise RunError(f"--resume: {out} has no {ckpt.FILENAME} to resume from")
-    init, chunk = compiled(learner)
-    template = init(jax.random.PRNGKey(seed), env_params, schedule)
-    wall_s = 0.0
-    if ckpt_path.exists():
-        ts, saved = ckpt.restore(ckpt_path, template)
-        diff = sorted(k_ for k_ in meta if saved.get("run", {}).get(k_) != meta[k_])
-        if diff:
-            raise ckpt.CheckpointError(f"{ckpt_path} was trained with different settings ({', '.join(diff)}); "
-                                       f"resume it with the same flags or choose another --out")
-        rows = _read_episodes(episodes_path, int(ts.update))
-        evals = _read_evaluations(evals_path, int(ts.update))
-        wall_s = float(saved.get("wall_s", 0.0))
-    else:
-        ts, rows, evals = template, [], []
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write(out / "run.json", json.dumps(meta, indent=1) + "\n")
-    best = max(evals, key=outcome_rank, default=None)
-
-    total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
-    bar = _Progress(config.num_updates * config.batch_size, int(ts.update) * config.batch_size, progress)
-    while int(ts.update) < total:
-        n = min(checkpoint_every, total - int(ts.update))
-        if eval_every:
-            n = min(n, eval_every - int(ts.update) % eval_every)
-        first = int(ts.update)
-        t0 = time.perf_counter()
-        ts, metrics = chunk(ts, env_params, schedule, n)
-        metrics = jax.device_get(metrics)
-        seconds = time.perf_counter() - t0
-        wall_s += seconds
-        update = int(ts.update)
-        rows += _episode_rows(metrics, first, config.batch_size, rows[-1][0] if rows else 0)
-        _write_episodes(episodes_path, rows)
-        if eval_every and (update % eval_every == 0 or update == config.num_updates):
-            o = evaluate_params(learner, scenario, ts.params, getattr(ts, "obs_norm", None), env_params)
-            row = {"update": update, "env_steps": update * config.batch_size, **{k: o[k] for k in EVALUATION_COLUMNS[2:]}}
-            evals.append(row)
-            _write_evaluations(evals_path, evals)
-            if best is None or outcome_rank(row) > outcome_rank(best):
-                best = row
-                ckpt.save(out / BEST_FILENAME, ts, {"run": meta, "update": update,
-                                                    "env_steps": update * config.batch_size, "evaluation": row})
-        ckpt.save(ckpt_path, ts, {"run": meta, "update": update, "env_steps": update * config.batch_size,
-                                  "wall_s": round(wall_s, 3)})
-        bar.advance(n * config.batch_size, seconds, rows[-1] if rows else None)
-    bar.close()
-    return {"out": str(out), "updates": int(ts.update), "episodes": len(rows), "state": ts, "learner": learner,
-            "wall_s": wall_s, "best": best, "evaluations": evals}
+    result = train_loop(learner, scenario, [Member(out, schedule, seed, meta)], ckpt_path, {"run": meta},
+                        batched=False, checkpoint_every=checkpoint_every, eval_every=eval_every, progress=progress,
+                        stop_after_updates=stop_after_updates)
+    return {"out": str(out), "updates": result["updates"], "episodes": result["episodes"][0],
+            "state": result["state"], "learner": learner, "wall_s": result["wall_s"], "best": result["best"][0],
+            "evaluations": result["evaluations"][0]}
 
 
 def train_ppo(out: Path, scenario: Scenario, config: PPOConfig, lr0: float, k: float, seed: int,
@@ -220,3 +341,30 @@ class _Progress:
     def close(self) -> None:
         if self.enabled:
             print(file=sys.stderr, flush=True)
+
+
+def randomized_env(out: Path, randomize: bool, resume: bool) -> EscapeEnv | None:
+    """`evade train ppo --randomize`: the environment over the robustness Domain (None without it),
+    recorded beside the run's checkpoint (randomization.json) so that loading and resuming rebuild it.
+    A resume must agree with how the run was started (CheckpointError otherwise)."""
+    from evade.environment.randomize import Domain
+    from evade.experiments.evaluation import DOMAIN_FILENAME, run_domain, write_run_domain
+
+    out = Path(out)
+    domain = Domain() if randomize else None
+    recorded = run_domain(out)
+    if (out / ckpt.FILENAME).exists():
+        if resume and recorded != domain:
+            how = "without --randomize" if recorded is None else "with --randomize"
+            if recorded is not None and domain is not None:
+                how = "over another randomisation domain (its randomization.json)"
+            raise ckpt.CheckpointError(f"{out} was trained {how}; resume it the way it was started")
+        return None if domain is None else EscapeEnv(domain=domain)
+    others = [p for p in out.iterdir() if p.name != DOMAIN_FILENAME] if out.is_dir() else []
+    if resume and others:
+        return None if domain is None else EscapeEnv(domain=domain)  # train_run refuses it, by name
+    if domain is None:
+        (out / DOMAIN_FILENAME).unlink(missing_ok=True)  # left by a randomised start that never checkpointed
+        return None
+    write_run_domain(out, domain)
+    return EscapeEnv(domain=domain)

@@ -41,7 +41,7 @@ class LearnerConfig:
 
     arch: tuple[int, ...] = (256, 256, 256)
     """Actor hidden layers (Table 1, ReLU), e.g. 64,64."""
-    total_steps: int = 3_500_000
+    total_steps: int = field(default=3_500_000, metadata={"flag": "steps"})
     """S_T: environment steps of the whole run (the paper's 3.5M)."""
     num_envs: int = 64
     """Parallel environments."""

@@ -9,7 +9,7 @@ The replay buffer, the parallel environments, the loop and the critic's network 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Sequence
 
 import flax.linen as nn
@@ -29,7 +29,10 @@ class DDPGConfig(OffPolicyConfig):
 
     name: ClassVar[str] = "ddpg"
 
-    noise: str = "ou"
+    lr0: float = field(default=1e-3, compare=False)
+    """l_B of eq. 14 (the critic's rate; the actor's is actor_lr_ratio of it), held constant by k = 0:
+    DDPG's usual rate (SB3's 1e-3)."""
+    noise: str = field(default="ou", metadata={"choices": NOISES})
     """Exploration noise: "ou" (Ornstein-Uhlenbeck, correlated over `ou_correlation_steps`) or
     "gaussian" (independent every step). OU by default: an action is a command *rate*, and escaping
     needs hundreds of steps of sustained pull; independent noise averages out within a few steps

@@ -85,8 +85,10 @@ class Agent:
         return algo_name(self.learner)
 
 
-def load_agent(path: str | Path) -> Agent:
-    """A trained agent from a run directory or a checkpoint file (`checkpoint.msgpack`, `best.msgpack`)."""
+def load_agent(path: str | Path, scenario: Scenario | None = None) -> Agent:
+    """A trained agent from a run directory or a checkpoint file (`checkpoint.msgpack`, `best.msgpack`).
+    It flies the scenario it was trained on, or `scenario` when one is given (`--scenario`: e.g.
+    another capture radius, another pursuer)."""
     path = ckpt.resolve(path)
     meta, _ = ckpt.read_meta(path)
     run = meta.get("run", {})
@@ -94,14 +96,14 @@ def load_agent(path: str | Path) -> Agent:
     if algo not in LEARNERS:
         raise ckpt.CheckpointError(f"{path}: unknown algorithm {algo!r} (known: {', '.join(LEARNERS)})")
     config = config_from_dict(algo, run["config"])
-    scenario = build_scenario(ScenarioConfig.from_dict(run["scenario"]))
+    trained = build_scenario(ScenarioConfig.from_dict(run["scenario"]))
     domain = run_domain(path.parent)
     env = EscapeEnv(domain=domain)  # the training environment: its state is in the checkpoint
     learner_cls = LEARNERS[algo][0]
     learner = learner_cls(config, env)
     schedule = Schedule(jnp.float32(run["lr0"]), jnp.float32(run["k"]))
-    template = jax.jit(learner.init)(jax.random.PRNGKey(run["seed"]), env.default_params(scenario), schedule)
+    template = jax.jit(learner.init)(jax.random.PRNGKey(run["seed"]), env.default_params(trained), schedule)
     ts, meta = ckpt.restore(path, template)
     if domain is not None:  # the agent flies the scenario's engagement unless asked otherwise
         learner = learner_cls(config, EscapeEnv())
-    return Agent(learner, ts.params, getattr(ts, "obs_norm", None), scenario, meta, path, domain)
+    return Agent(learner, ts.params, getattr(ts, "obs_norm", None), scenario or trained, meta, path, domain)

@@ -8,7 +8,7 @@ The replay buffer, the parallel environments, the loop and the critics' networks
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Sequence
 
 import flax.linen as nn
@@ -29,6 +29,8 @@ class SACConfig(OffPolicyConfig):
 
     name: ClassVar[str] = "sac"
 
+    lr0: float = field(default=3e-4, compare=False)
+    """l_B of eq. 14, held constant by k = 0: SAC's usual rate (SB3's 3e-4)."""
     init_alpha: float = 1.0
     """Initial entropy temperature (SB3's "auto" starts at 1)."""
     target_entropy: float | None = None

@@ -1,0 +1,7 @@
+"""`python -m evade.cli`."""
+
+import sys
+
+from evade.cli import main
+
+sys.exit(main())

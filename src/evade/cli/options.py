@@ -1,0 +1,189 @@
+"""The flags of `evade` that belong to no config: what a command reads (a scenario, an agent), where it
+writes, how it reports. Each is a field with its docstring (evade.cli.flags builds the flag), and the
+flags several commands share are declared once, in the small classes at the top; a command that
+needs another default redeclares the field in its own class."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from evade.experiments import robustness as rb
+from evade.experiments.evaluation import LEARNERS
+from evade.learners.config import LearnerConfig
+
+
+@dataclass(kw_only=True)
+class Scenario:
+    scenario: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
+    """Scenario config (default: the scenario page's)."""
+
+
+@dataclass(kw_only=True)
+class Json:
+    json: bool = False
+    """Print one JSON object on stdout."""
+
+
+@dataclass(kw_only=True)
+class Plot:
+    plot: str | None = field(default=None, metadata={"metavar": "DIR"})
+    """Write trajectory, distance and command figures (PNG) there."""
+
+
+@dataclass(kw_only=True)
+class Seed:
+    seed: int = 0
+    """Random seed."""
+
+
+@dataclass(kw_only=True)
+class Out:
+    out: str = field(metadata={"metavar": "DIR"})
+    """Output folder (rerun the same command to resume)."""
+
+
+@dataclass(kw_only=True)
+class RunDir(Out):
+    out: str = field(metadata={"metavar": "DIR"})
+    """Run directory."""
+    resume: bool = False
+    """Continue the run in --out from its checkpoint."""
+
+
+@dataclass(kw_only=True)
+class AgentPath:
+    agent: str = field(metadata={"metavar": "PATH"})
+    """A run's --out directory or its checkpoint file."""
+
+
+@dataclass(kw_only=True)
+class Checkpoints:
+    checkpoint_every: int = field(default=10, metadata={"metavar": "N"})
+    """Updates between checkpoints."""
+
+
+@dataclass(kw_only=True)
+class Simulate(Scenario, Json, Plot):
+    schedule: str | None = field(default=None, metadata={"metavar": "FILE.json"})
+    """An open-loop command schedule, {"t_s": [...], "alpha_deg": [...], "heel_deg": [...]} (default: no
+    manoeuvre)."""
+
+
+@dataclass(kw_only=True)
+class TrainPPO(Seed, Checkpoints, Scenario, RunDir):
+    randomize: bool = False
+    """Train over the robustness distribution of engagements (range, aspect, heading, the EFV's
+    altitude and speed, the PFV's N', b and lag, observation noise; docs/robustness.md)."""
+
+
+@dataclass(kw_only=True)
+class TrainOffPolicy(Seed, Checkpoints, Scenario, RunDir):
+    eval_every: int = field(default=10, metadata={"metavar": "N"})
+    """Updates between deterministic evaluations (evaluations.csv, best.msgpack; 0: none)."""
+
+
+@dataclass(kw_only=True)
+class SweepPPO(Checkpoints, Scenario, Out):
+    grid: str = "paper"
+    """The configurations: 'paper' (Table 5's 24)."""
+    only: str | None = field(default=None, metadata={"metavar": "I,J,..."})
+    """Only these Table 5 indices (1-24)."""
+    seeds: int = 1
+    """Seeds per configuration (the paper: 1)."""
+    eval_every: int = field(default=1, metadata={"metavar": "N"})
+    """Updates between deterministic evaluations; a member's result is its best (0: the final policy)."""
+    stall_timeout: float = field(default=900.0, metadata={"metavar": "S"})
+    """Restart a worker (from its checkpoint) after S seconds without progress."""
+
+
+@dataclass(kw_only=True)
+class Evaluate(AgentPath, Json, Plot):
+    pass
+
+
+@dataclass(kw_only=True)
+class Refine(Out, Json):
+    chunk: int | None = field(default=None, metadata={"metavar": "N"})
+    """Candidates flown together per device (speed only; default: as many as fit the L2 cache, 2 for a
+    256x3 actor)."""
+    devices: int | None = field(default=None, metadata={"metavar": "N"})
+    """Host devices (cores) to spread candidates over (default: all)."""
+
+
+@dataclass(kw_only=True)
+class RefineSweep:
+    grid: str = "paper"
+    """paper (Table 6's 12 setups) or strategies (the evosax strategies beside the elitist search at one
+    budget)."""
+    only: str | None = field(default=None, metadata={"metavar": "I,J,..."})
+    """--grid paper: only these Table 6 setups (1-12)."""
+    strategies: str | None = field(default=None, metadata={"metavar": "A,B,..."})
+    """--grid strategies: which (default: all of evade.learners.es.STRATEGIES)."""
+    generations: int = field(default=50, metadata={"metavar": "G"})
+    """--grid strategies: generations."""
+    candidates: int = field(default=50, metadata={"metavar": "S"})
+    """--grid strategies: candidates per generation."""
+
+
+@dataclass(kw_only=True)
+class Compare(Seed, Checkpoints, Scenario, Out):
+    algos: str = ",".join(LEARNERS)
+    """Comma-separated learners."""
+    steps: int = LearnerConfig.total_steps
+    """Environment steps per learner."""
+    run: list[str] = field(default_factory=list, metadata={"metavar": "ALGO=PATH"})
+    """Take a finished run instead of training (repeatable), e.g. ppo=runs/sweep/best."""
+    eval_every: int = field(default=10, metadata={"metavar": "N"})
+    """Updates between evaluations."""
+    window: int = 20
+    """Moving-average window of the curves, in episodes."""
+
+
+@dataclass(kw_only=True)
+class Reproduce(Scenario, Out):
+    out: str = field(default="results", metadata={"metavar": "DIR"})
+    """Output folder."""
+    preset: str = "quick"
+    """smoke (<= 3 min), quick (<= 20 min) or paper (evade.experiments.reproduce.PRESETS)."""
+    budgets: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
+    """Budget overrides: [ppo], [baselines], [es], [optimum], [robustness] tables."""
+    budget: list[str] = field(default_factory=list, metadata={"metavar": "KEY=VALUE"})
+    """One budget override, e.g. ppo.steps=200000 or ppo.configs=[1,7] (repeatable)."""
+    force: list[str] = field(default_factory=list, metadata={"metavar": "STAGE"})
+    """Rerun this stage even if it finished (repeatable)."""
+
+
+@dataclass(kw_only=True)
+class Optimize(Scenario, Json):
+    warm_start: list[str] = field(default_factory=list, metadata={"metavar": "PATH"})
+    """Seed a start with this flight's commands: an agent (run directory or checkpoint) or a schedule
+    (.json); repeatable. The optimum is then at least as good as each."""
+    schedule_out: str | None = field(default=None, metadata={"metavar": "FILE.json"})
+    """Write the optimum's per-step command schedule."""
+    out: str | None = field(default=None, metadata={"metavar": "DIR"})
+    """Also write the tables (optimum, classical baselines), schedules and figures there."""
+
+
+@dataclass(kw_only=True)
+class Robustness(Json):
+    agent: list[str] = field(metadata={"metavar": "PATH"})
+    """A run's --out directory or checkpoint file; repeat as LABEL=PATH to compare agents on one
+    sample (robustness_compare.csv/md)."""
+    samples: int = field(default=rb.DEFAULT_SAMPLES, metadata={"metavar": "N", "exclusive": "what"})
+    """Engagements in the Monte Carlo sample."""
+    grid: bool = field(default=False, metadata={"exclusive": "what"})
+    """Fly the range x aspect grid instead, other factors nominal (heatmap.png)."""
+    grid_shape: str = field(default="x".join(map(str, rb.GRID_SHAPE)), metadata={"metavar": "RxA"})
+    """Ranges x aspects of --grid."""
+    seed: int = rb.DEFAULT_SEED
+    """Seed of the sample (its stream is one no training run draws from)."""
+    out: str = field(default="robustness", metadata={"metavar": "DIR"})
+    """Output folder."""
+
+
+@dataclass(kw_only=True)
+class Export(AgentPath):
+    format: str = field(default="onnx", metadata={"choices": "evade.experiments.export.FORMATS"})
+    """The actor's file format."""
+    out: str | None = field(default=None, metadata={"metavar": "FILE"})
+    """Output file (default: actor.<format> beside the checkpoint)."""
