@@ -95,3 +95,108 @@ def test_entry_point_keeps_stdout_pure_and_exit_code(tmp_path):
     bad = subprocess.run(exe + ["simulate", "--schedule", str(tmp_path / "none.json")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and bad.stdout == "" and "evade: error:" in bad.stderr
+
+
+# --- flags built from the config dataclasses (evade.cli.flags) -----------------------------------
+
+import dataclasses  # noqa: E402
+
+from evade.cli import build_parser, commands  # noqa: E402
+from evade.cli.flags import flag_of  # noqa: E402
+
+
+def _parse(argv):
+    return build_parser().parse_args(argv)
+
+
+def test_every_flag_default_is_its_dataclass_default():
+    """Each command's flags are its dataclasses' fields: same names, same defaults, nothing by hand."""
+    required = {"out": "x", "agent": "x"}
+    for c in commands():
+        argv = list(c.path)
+        seen = set()
+        for cls in c.sections:
+            for f in dataclasses.fields(cls):
+                if f.name in required and f.default is dataclasses.MISSING and f.name not in seen:
+                    argv += [flag_of(f), required[f.name]]
+                seen.add(f.name)
+        args = _parse(argv)
+        declared = set()
+        for cls in c.sections:
+            for f in dataclasses.fields(cls):
+                if f.name in c.exclude or f.name in declared or f.default is dataclasses.MISSING and \
+                        f.default_factory is dataclasses.MISSING:
+                    declared.add(f.name)
+                    continue
+                declared.add(f.name)
+                default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                assert getattr(args, f.name) == default, (c.path, f.name)
+
+
+def test_config_flags_keep_their_names_and_choices():
+    from evade.environment.env import PV_MODES
+    from evade.learners.ddpg import NOISES
+    from evade.learners.es import ACCEPTANCE_RULES, STRATEGIES
+
+    p = build_parser()
+    sub = {a.dest: a for a in p._subparsers._group_actions}["command"].choices
+    ppo = sub["train"]._subparsers._group_actions[0].choices["ppo"]
+    opts = {s: a for a in ppo._actions for s in a.option_strings}
+    assert tuple(opts["--pv-mode"].choices) == tuple(PV_MODES) and opts["--steps"].dest == "total_steps"
+    ddpg = sub["train"]._subparsers._group_actions[0].choices["ddpg"]
+    assert tuple({s: a for a in ddpg._actions for s in a.option_strings}["--noise"].choices) == tuple(NOISES)
+    refine = {s: a for a in sub["refine"]._actions for s in a.option_strings}
+    assert tuple(refine["--strategy"].choices) == tuple(STRATEGIES)
+    assert tuple(refine["--acceptance"].choices) == tuple(ACCEPTANCE_RULES)
+    for flag in ("--arch", "--lr0", "--k", "--num-envs", "--rollout-steps", "--checkpoint-every", "--seed",
+                 "--scenario", "--out", "--resume", "--randomize", "--gae-lambda", "--init-log-std",
+                 "--final-log-std", "--anneal-fraction", "--bound-coef", "--pe-weight", "--pv-weight"):
+        assert flag in opts, flag
+
+
+def test_per_algorithm_schedule_defaults():
+    assert (_parse(["train", "ppo", "--out", "x"]).lr0, _parse(["train", "ppo", "--out", "x"]).k) == (1e-3, 2.0)
+    assert (_parse(["train", "sac", "--out", "x"]).lr0, _parse(["train", "sac", "--out", "x"]).k) == (3e-4, 0.0)
+    assert (_parse(["train", "ddpg", "--out", "x"]).lr0, _parse(["train", "ddpg", "--out", "x"]).k) == (1e-3, 0.0)
+    a = _parse(["sweep", "ppo", "--out", "x"])
+    assert not hasattr(a, "arch") and not hasattr(a, "lr0")  # Table 5 sets them
+    assert _parse(["refine-sweep", "--agent", "a", "--out", "x"]).generations == 50
+    assert _parse(["refine", "--agent", "a", "--out", "x"]).generations == 200
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "ppo", "--steps", "100"], "--steps = 100 is less than one update (4096)"),
+    (["train", "ppo", "--num-envs", "0"], "--num-envs = 0 must be a positive integer"),
+    (["train", "ppo", "--minibatches", "3"], "--minibatches = 3 must divide"),
+    (["train", "ppo", "--lr0", "0"], "--lr0 = 0.0 must be positive"),
+    (["train", "sac", "--k", "-1"], "--k = -1.0 must be >= 0"),
+    (["train", "ppo", "--arch", "0,4"], "--arch = (0, 4): each layer size must be between 1 and 4096"),
+    (["train", "ddpg", "--gamma", "1.5"], "--gamma = 1.5 must be in (0.0, 1.0]"),
+    (["optimize", "--starts", "0"], "--starts = 0 must be >= 1"),
+    (["optimize", "--iterations", "1,2"], "--iterations = (1, 2): block_steps"),
+])
+def test_a_bad_value_names_the_flag_typed(tmp_path, capsys, argv, needle):
+    assert main(argv + (["--out", str(tmp_path / "r")] if argv[0] == "train" else [])) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("evade: error:") and needle in err
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "ppo", "--gamma", "nan"], ["train", "sac", "--lr0", "inf"], ["optimize", "--penalty", "inf"],
+    ["train", "ppo", "--steps", "many"], ["train", "ppo", "--arch", "64,x"], ["train", "ppo", "--pv-mode", "wild"],
+])
+def test_argparse_errors_read_as_ours_and_reject_non_finite_numbers(tmp_path, capsys, argv):
+    with pytest.raises(SystemExit) as exc:
+        main(argv + ["--out", str(tmp_path / "r")] if argv[0] == "train" else argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "evade: error: argument " + argv[-2] in err
+
+
+def test_help_reads_for_every_command(capsys):
+    for c in commands():
+        with pytest.raises(SystemExit) as exc:
+            main(list(c.path) + ["--help"])
+        assert exc.value.code == 0
+        out = capsys.readouterr().out
+        assert out.startswith("usage: evade " + " ".join(c.path)) and "(default: None)" not in out

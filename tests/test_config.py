@@ -2,6 +2,7 @@
 (shared/docs/scenario.md), and every invalid value or file is a ConfigError that names the field."""
 
 import dataclasses
+import re
 
 import pytest
 
@@ -267,3 +268,72 @@ def test_non_table_document_is_rejected():
     with pytest.raises(ConfigError):
         ScenarioConfig.from_dict([("pfv", {})])  # type: ignore[arg-type]
 
+
+
+# --- the learners' configs (evade.learners.config.LearnerConfig) ----------------------------------
+
+from evade.learners.config import LearnerConfig  # noqa: E402
+from evade.learners.ddpg import DDPGConfig  # noqa: E402
+from evade.learners.ppo import PPOConfig  # noqa: E402
+from evade.learners.sac import SACConfig  # noqa: E402
+
+SHARED = ("arch", "total_steps", "num_envs", "rollout_steps", "gamma", "reward_scale", "final_weight", "pe_weight",
+          "pv_weight", "pv_mode", "lr0", "k")
+
+
+def test_learner_configs_share_one_base_with_the_schedule():
+    base = {f.name for f in dataclasses.fields(LearnerConfig)}
+    assert set(SHARED) == base
+    for cls, lr0, k in ((PPOConfig, 1e-3, 2.0), (SACConfig, 3e-4, 0.0), (DDPGConfig, 1e-3, 0.0)):
+        assert issubclass(cls, LearnerConfig)
+        c = cls()
+        assert (c.lr0, c.k) == (lr0, k)
+        s = c.schedule
+        assert s.lr0.dtype == "float32" and float(s.lr0) == pytest.approx(lr0) and float(s.k) == k
+
+
+def test_schedule_is_data_not_the_compiled_program():
+    """Learners that differ only in l_B and k share a compilation, and a run records the schedule beside
+    the config (run.json's lr0, k), so the config's dict is the one older versions wrote."""
+    assert PPOConfig(lr0=1e-4, k=3.0) == PPOConfig() and hash(PPOConfig(lr0=1e-4)) == hash(PPOConfig())
+    d = PPOConfig(lr0=1e-4).to_dict()
+    assert "lr0" not in d and "k" not in d and d["arch"] == [256, 256, 256]
+    assert PPOConfig(lr0=1e-4).to_dict(schedule=True)["lr0"] == 1e-4
+
+
+@pytest.mark.parametrize("cls", [PPOConfig, SACConfig, DDPGConfig])
+def test_a_recorded_config_without_the_schedule_loads(cls):
+    old = cls().to_dict()  # what checkpoints hold (lists for tuples, no lr0/k)
+    assert cls.from_dict(old) == cls() and cls.from_dict(old).lr0 == cls().lr0
+    assert cls.from_dict(cls(lr0=5e-4).to_dict(schedule=True)).lr0 == 5e-4
+
+
+@pytest.mark.parametrize("field, value, needle", [
+    ("gamma", float("nan"), "gamma = nan must be a finite number"),
+    ("lr0", float("inf"), "lr0 = inf must be a finite number"),
+    ("pe_weight", float("-inf"), "pe_weight = -inf must be a finite number"),
+    ("lr0", 0.0, "lr0 = 0.0 must be positive"),
+    ("k", -1.0, "k = -1.0 must be >= 0"),
+    ("num_envs", True, "num_envs = True must be a positive integer"),
+    ("arch", (0, 4), "arch = (0, 4): each layer size must be between 1 and 4096"),
+    ("pv_mode", "wild", "pv_mode = 'wild'; allowed: potential"),
+])
+@pytest.mark.parametrize("cls", [PPOConfig, SACConfig, DDPGConfig])
+def test_learner_config_errors_name_the_field(cls, field, value, needle):
+    with pytest.raises(ValueError, match=re.escape(f"{cls.name}.{needle}")):
+        cls(**{field: value})
+
+
+def test_reproduce_presets_are_typed_and_keep_their_json():
+    from evade.experiments.reproduce import PRESETS, Budgets, ReproduceError, budgets, load_budgets
+
+    for name, b in PRESETS.items():
+        assert isinstance(b, Budgets) and budgets(name) == b.to_dict()
+    quick = load_budgets("quick")
+    assert quick.ppo.config((64, 64)) == PPOConfig(arch=(64, 64), total_steps=2_000_000)
+    assert quick.optimum.config().iterations == (100, 60)
+    assert load_budgets("smoke", overrides=["es.sigma=1"]).es.sigma == 1.0
+    with pytest.raises(ReproduceError, match=r"ppo\.configs = \[1, 'a'\] must be a list of int"):
+        load_budgets("smoke", overrides=['ppo.configs=[1,"a"]'])
+    with pytest.raises(ReproduceError, match="robustness.grid"):
+        load_budgets("smoke", overrides=["robustness.grid=[1]"])

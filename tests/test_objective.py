@@ -135,6 +135,8 @@ def test_the_sweep_tables_follow_the_capture_radius(tmp_path):
     for r in (30.0, 50.0):
         out = tmp_path / f"r{r:g}"
         _member_with_radius(AGENT, out / "runs" / sweep.member_name(13, 0), r)
+        scenario = ScenarioConfig().replace(simulation={"capture_radius_m": r}).to_dict()
+        (out / "sweep.json").write_text(json.dumps({"scenario": scenario}))
         summary = sweep.summarize(out, [config], 1, 4096, {"64x64": {"wall_s": 1.0, "peak_rss_mib": 1.0}},
                                   log=lambda _: None)
         members = (out / "members.csv").read_text().splitlines()
@@ -154,4 +156,6 @@ def test_the_optimisers_constraint_follows_the_capture_radius(scenarios, optimum
         f = optimize.fly_rates_batch(sc.params, sc.initial_state, jnp.asarray(rates[None]), config.segment_steps)
         assert float(f.evasion_distance_m[0]) == pytest.approx(optimum_flights[r].outcome["evasion_distance_m"], abs=1e-9)
         assert bool(optimize.feasible(problem, f)[0]) is (r == 30.0)
-        assert (float(optimize.constraints(problem, jax.tree_util.tree_map(lambda x: x[0], f))[0]) <= 0.0) is (r == 30.0)
+        g_d = float(optimize.constraints(problem, jax.tree_util.tree_map(lambda x: x[0], f))[0])
+        assert g_d == pytest.approx(r + config.margin_m - float(f.evasion_distance_m[0]), abs=1e-12)
+        assert (g_d > 19.0) is (r == 50.0)  # 50 m wants ~20 m more than the 30.00 m flight has

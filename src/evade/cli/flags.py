@@ -162,7 +162,9 @@ def add_flags(parser: argparse.ArgumentParser, cls, exclude=(), title: str | Non
         where = target
         if "exclusive" in f.metadata:
             name = f.metadata["exclusive"]
-            where = groups.setdefault(name, target.add_mutually_exclusive_group())
+            if name not in groups:
+                groups[name] = target.add_mutually_exclusive_group()
+            where = groups[name]
         where.add_argument(flag_of(f), **kw)
 
 

@@ -44,8 +44,8 @@ class RefineError(ValueError):
 class RefineRequest:
     """What `evade refine` was asked. Paper defaults: its best setup (Table 6, no. 8)."""
 
-    agent: str
-    """The start: a PPO run's checkpoint (resolved path)."""
+    agent: str = field(metadata={"metavar": "PATH"})
+    """The start: a PPO run's directory or checkpoint (kept as the checkpoint's resolved path)."""
     generations: int = 200
     """G_max of Table 3."""
     candidates: int = 200

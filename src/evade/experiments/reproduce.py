@@ -15,12 +15,13 @@ reported as not run, never faked; numbers a stage did not measure are not shown.
 
 from __future__ import annotations
 
-import copy
 import json
 import re
 import shutil
 import time
 import tomllib
+import typing
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -29,54 +30,180 @@ from evade.experiments import engagements, report, tables
 
 STAGES = ("calibration", "baseline", "ppo_sweep", "sac_ddpg", "es_refinement", "optimum", "robustness", "report")
 
-PRESETS: dict[str, dict] = {
-    "smoke": {
-        "ppo": {"configs": [1], "steps": 16384, "seeds": 1, "num_envs": 16, "rollout_steps": 64,
-                "checkpoint_every": 2},
-        "baselines": {"algos": ["sac", "ddpg"], "steps": 4096},
-        "es": {"setups": [], "generations": 3, "candidates": 8, "sigma": 0.01},
-        "optimum": {"starts": 2, "block_steps": [100], "iterations": [4], "learning_rate": [0.08],
-                    "polish_rounds": 0},
-        "robustness": {"steps": 16384, "num_envs": 16, "samples": 32, "grid": [3, 3]},
-    },
-    "quick": {
-        "ppo": {"configs": [1, 7, 13, 19], "steps": 2_000_000, "seeds": 2, "num_envs": 64, "rollout_steps": 64,
-                "checkpoint_every": 10},
-        "baselines": {"algos": ["sac", "ddpg"], "steps": 200_000},
-        "es": {"setups": [], "generations": 50, "candidates": 50, "sigma": 0.01},
-        "optimum": {"starts": 4, "block_steps": [100, 25], "iterations": [100, 60],
-                    "learning_rate": [0.08, 0.04], "polish_rounds": 5},
-        "robustness": {"steps": 1_000_000, "num_envs": 64, "samples": 256, "grid": [11, 13]},
-    },
-    "paper": {
-        "ppo": {"configs": list(range(1, 25)), "steps": 3_500_000, "seeds": 1, "num_envs": 64, "rollout_steps": 64,
-                "checkpoint_every": 10},
-        "baselines": {"algos": ["sac", "ddpg"], "steps": 3_500_000},
-        "es": {"setups": list(range(1, 13)), "generations": 200, "candidates": 200, "sigma": 0.01},
-        "optimum": {"starts": 32, "block_steps": [100, 25, 5, 1], "iterations": [120, 80, 60, 60],
-                    "learning_rate": [0.08, 0.04, 0.02, 0.01], "polish_rounds": 20},
-        "robustness": {"steps": 3_500_000, "num_envs": 64, "samples": 1024, "grid": [11, 13]},
-    },
-}
-"""Budgets of each preset. smoke: at most 3 minutes (the tests run it); quick (the default): at most
-20 minutes on a 2-core machine, PPO escaping; paper: Tables 1-3, 5 and 6 in full. es.setups lists
-Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
-sigma. optimum: `evade optimize`'s settings (evade.engagement.optimize.OptimizeConfig; the paper
-preset's are its defaults, the others a coarser grid and fewer starts, so their optimum is a lower
-bound on the true one). robustness: the randomised PPO agent's training budget (64x64, lr0 1e-3, k 2,
-the robustness Domain), the held-out sample's size and the range x aspect grid of the heatmaps."""
-
-
 class ReproduceError(ValueError):
     """A bad preset, budget or stage name, or an output folder that holds another request."""
 
 
-def budgets(preset: str, toml_path: str | None = None, overrides: list[str] | None = None) -> dict:
-    """The preset's budgets, then a TOML file's tables ([ppo], [baselines], [es]), then KEY=VALUE
-    overrides (e.g. ppo.steps=200000, ppo.configs=[1,7]); every key and type is checked."""
+@dataclass(frozen=True)
+class _Section:
+    """One table of budgets ([ppo], ...): typed fields, read also as the JSON dict (b["ppo"]["steps"])."""
+
+    def __getitem__(self, name: str):
+        return self.to_dict()[name]
+
+    def to_dict(self) -> dict:
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class PPOBudget(_Section):
+    """The PPO sweep (`evade sweep ppo`) of the stage ppo_sweep."""
+
+    configs: tuple[int, ...]
+    """Table 5 indices (1-24) to train."""
+    steps: int
+    """Environment steps per run."""
+    seeds: int
+    """Seeds per configuration."""
+    num_envs: int
+    rollout_steps: int
+    checkpoint_every: int
+
+    def config(self, arch: tuple[int, ...]):
+        from evade.learners.ppo import PPOConfig
+
+        return PPOConfig(arch=arch, total_steps=self.steps, num_envs=self.num_envs, rollout_steps=self.rollout_steps)
+
+
+@dataclass(frozen=True)
+class BaselinesBudget(_Section):
+    """SAC and DDPG beside PPO (`evade compare`)."""
+
+    algos: tuple[str, ...]
+    steps: int
+
+
+@dataclass(frozen=True)
+class ESBudget(_Section):
+    """The ES refinement: Table 6 setups to run, or (setups empty) one refinement at this budget."""
+
+    setups: tuple[int, ...]
+    generations: int
+    candidates: int
+    sigma: float
+
+
+@dataclass(frozen=True)
+class OptimumBudget(_Section):
+    """`evade optimize`'s settings (evade.engagement.optimize.OptimizeConfig; the others its defaults)."""
+
+    starts: int
+    block_steps: tuple[int, ...]
+    iterations: tuple[int, ...]
+    learning_rate: tuple[float, ...]
+    polish_rounds: int
+
+    def config(self):
+        """The optimum stage's OptimizeConfig (ReproduceError if these budgets do not make one)."""
+        from evade.engagement.optimize import OptimizeConfig
+
+        try:
+            return OptimizeConfig(**{f.name: getattr(self, f.name) for f in fields(self)})
+        except (TypeError, ValueError) as err:
+            raise ReproduceError(f"optimum budgets {self.to_dict()}: {err}") from err
+
+
+@dataclass(frozen=True)
+class RobustnessBudget(_Section):
+    """The randomised PPO agent's training budget (64x64, lr0 1e-3, k 2, the robustness Domain), the
+    held-out sample's size and the range x aspect grid of the heatmaps."""
+
+    steps: int
+    num_envs: int
+    samples: int
+    grid: tuple[int, ...]
+    """Ranges x aspects of the heatmaps."""
+
+    def __post_init__(self):
+        if len(self.grid) != 2 or min(self.grid) < 2:
+            raise ReproduceError(f"robustness.grid = {list(self.grid)}: expected [ranges, aspects], each >= 2")
+
+    def config(self):
+        from evade.learners.ppo import PPOConfig
+
+        return PPOConfig(arch=(64, 64), total_steps=self.steps, num_envs=self.num_envs)
+
+
+@dataclass(frozen=True)
+class Budgets:
+    """Every stage's budgets: one typed table per section of the TOML file."""
+
+    ppo: PPOBudget
+    baselines: BaselinesBudget
+    es: ESBudget
+    optimum: OptimumBudget
+    robustness: RobustnessBudget
+
+    def __getitem__(self, section: str) -> _Section:
+        return getattr(self, section)
+
+    def to_dict(self) -> dict:
+        """The JSON of reproduce.json and summary.json (tuples as lists)."""
+        return {f.name: getattr(self, f.name).to_dict() for f in fields(self)}
+
+
+PRESETS: dict[str, Budgets] = {
+    "smoke": Budgets(
+        ppo=PPOBudget(configs=(1,), steps=16384, seeds=1, num_envs=16, rollout_steps=64, checkpoint_every=2),
+        baselines=BaselinesBudget(algos=("sac", "ddpg"), steps=4096),
+        es=ESBudget(setups=(), generations=3, candidates=8, sigma=0.01),
+        optimum=OptimumBudget(starts=2, block_steps=(100,), iterations=(4,), learning_rate=(0.08,), polish_rounds=0),
+        robustness=RobustnessBudget(steps=16384, num_envs=16, samples=32, grid=(3, 3)),
+    ),
+    "quick": Budgets(
+        ppo=PPOBudget(configs=(1, 7, 13, 19), steps=2_000_000, seeds=2, num_envs=64, rollout_steps=64,
+                      checkpoint_every=10),
+        baselines=BaselinesBudget(algos=("sac", "ddpg"), steps=200_000),
+        es=ESBudget(setups=(), generations=50, candidates=50, sigma=0.01),
+        optimum=OptimumBudget(starts=4, block_steps=(100, 25), iterations=(100, 60), learning_rate=(0.08, 0.04),
+                              polish_rounds=5),
+        robustness=RobustnessBudget(steps=1_000_000, num_envs=64, samples=256, grid=(11, 13)),
+    ),
+    "paper": Budgets(
+        ppo=PPOBudget(configs=tuple(range(1, 25)), steps=3_500_000, seeds=1, num_envs=64, rollout_steps=64,
+                      checkpoint_every=10),
+        baselines=BaselinesBudget(algos=("sac", "ddpg"), steps=3_500_000),
+        es=ESBudget(setups=tuple(range(1, 13)), generations=200, candidates=200, sigma=0.01),
+        optimum=OptimumBudget(starts=32, block_steps=(100, 25, 5, 1), iterations=(120, 80, 60, 60),
+                              learning_rate=(0.08, 0.04, 0.02, 0.01), polish_rounds=20),
+        robustness=RobustnessBudget(steps=3_500_000, num_envs=64, samples=1024, grid=(11, 13)),
+    ),
+}
+"""Budgets of each preset. smoke: at most 3 minutes (the tests run it); quick (the default): at most
+20 minutes on a 2-core machine, PPO escaping; paper: Tables 1-3, 5 and 6 in full. es.setups lists
+Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
+sigma. optimum: the paper preset's are OptimizeConfig's defaults, the others a coarser grid and fewer
+starts, so their optimum is a lower bound on the true one."""
+
+
+def _type_name(tp) -> str:
+    return "list" if typing.get_origin(tp) is tuple else tp.__name__
+
+
+def _check(key: str, value, tp, old, source: str):
+    """`value` as the field's type (an int where a float is asked; a list for a tuple), or the error."""
+    if typing.get_origin(tp) is tuple:
+        item = typing.get_args(tp)[0]
+        ok = isinstance(value, list) and all(isinstance(v, item) and not isinstance(v, bool)
+                                             or item is float and isinstance(v, int) and not isinstance(v, bool)
+                                             for v in value)
+        if not ok:
+            raise ReproduceError(f"{source}: {key} = {value!r} must be a list of {item.__name__} like {list(old)!r}")
+        return tuple(item(v) for v in value)
+    if isinstance(value, bool) or not (isinstance(value, tp) or tp is float and isinstance(value, int)):
+        raise ReproduceError(f"{source}: {key} = {value!r} must be a {_type_name(tp)} like {old!r}")
+    if tp in (int, float) and not value > 0:  # NaN too
+        raise ReproduceError(f"{source}: {key} = {value!r} must be positive")
+    return tp(value)
+
+
+def load_budgets(preset: str, toml_path: str | None = None, overrides: list[str] | None = None) -> Budgets:
+    """The preset's budgets, then a TOML file's tables ([ppo], [baselines], [es], [optimum],
+    [robustness]), then KEY=VALUE overrides (e.g. ppo.steps=200000, ppo.configs=[1,7]); every key
+    and type is checked."""
     if preset not in PRESETS:
         raise ReproduceError(f"--preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    b = copy.deepcopy(PRESETS[preset])
+    b = PRESETS[preset]
     items: list[tuple[str, object, str]] = []
     if toml_path:
         try:
@@ -96,32 +223,28 @@ def budgets(preset: str, toml_path: str | None = None, overrides: list[str] | No
         except json.JSONDecodeError:
             value = raw
         items.append((key.strip(), value, "--budget"))
+    sections = {f.name: f.type for f in fields(Budgets)}
     for key, value, source in items:
         section, _, name = key.partition(".")
-        if section not in b or name not in b[section]:
-            known = ", ".join(f"{s}.{k}" for s in b for k in b[s])
+        table = getattr(b, section) if section in sections else None
+        hints = typing.get_type_hints(type(table)) if table is not None else {}
+        if name not in hints:
+            known = ", ".join(f"{s}.{f.name}" for s in sections for f in fields(getattr(b, s)))
             raise ReproduceError(f"{source}: unknown budget {key!r}; known: {known}")
-        old = b[section][name]
-        if isinstance(old, bool) or type(value) is not type(old) and not (isinstance(old, float) and isinstance(value, int)):
-            raise ReproduceError(f"{source}: {key} = {value!r} must be a {type(old).__name__} like {old!r}")
-        if isinstance(old, (int, float)) and value <= 0:
-            raise ReproduceError(f"{source}: {key} = {value!r} must be positive")
-        b[section][name] = value
-    optimize_config(b)
+        old = getattr(table, name)
+        b = replace(b, **{section: replace(table, **{name: _check(key, value, hints[name], old, source)})})
+    b.optimum.config()
     return b
 
 
-def optimize_config(b: dict):
-    """The optimum stage's OptimizeConfig from the budgets (ReproduceError if they do not make one)."""
-    from evade.engagement.optimize import OptimizeConfig
+def budgets(preset: str, toml_path: str | None = None, overrides: list[str] | None = None) -> dict:
+    """`load_budgets` as the JSON dict that reproduce.json records."""
+    return load_budgets(preset, toml_path, overrides).to_dict()
 
-    o = b["optimum"]
-    try:
-        return OptimizeConfig(starts=o["starts"], block_steps=tuple(o["block_steps"]),
-                              iterations=tuple(o["iterations"]), learning_rate=tuple(float(x) for x in o["learning_rate"]),
-                              polish_rounds=o["polish_rounds"])
-    except (TypeError, ValueError) as err:
-        raise ReproduceError(f"optimum budgets {o}: {err}") from err
+
+def optimize_config(b: Budgets):
+    """The optimum stage's OptimizeConfig from the budgets (ReproduceError if they do not make one)."""
+    return b.optimum.config()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -129,13 +252,13 @@ def optimize_config(b: dict):
 # .png figures])]}; the report is assembled from these records.
 
 
-def _stage_calibration(scenario: Scenario, out: Path, b: dict, log) -> dict:
+def _stage_calibration(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     engagements.write_calibration(scenario, out)
     return {"headline": {}, "sections": [
         ("Initial state (Table 4) and calibration", ["initial_state.md", "calibration.md"])]}
 
 
-def _stage_baseline(scenario: Scenario, out: Path, b: dict, log) -> dict:
+def _stage_baseline(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     outcomes = engagements.run_reference_engagements(scenario, out)
     for name, o in outcomes.items():
         log(f"      {name}: evasion {o['evasion_distance_m']:.3f} m, residual {o['residual_velocity_mps']:.3f} m/s, "
@@ -145,19 +268,16 @@ def _stage_baseline(scenario: Scenario, out: Path, b: dict, log) -> dict:
             "sections": [("Reference engagements (Fig. 4 analogue)", ["engagements.md"] + figs)]}
 
 
-def _stage_ppo_sweep(scenario: Scenario, out: Path, b: dict, log) -> dict:
+def _stage_ppo_sweep(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     from evade.experiments.sweep import paper_grid, sweep_ppo
-    from evade.learners.ppo import PPOConfig
 
-    p = b["ppo"]
-    wanted = set(p["configs"])
+    p = b.ppo
+    wanted = set(p.configs)
     grid = [c for c in paper_grid() if c.index in wanted]
     if len(grid) != len(wanted):
-        raise ReproduceError(f"ppo.configs = {p['configs']}: Table 5 indices are 1-24")
-    config = PPOConfig(arch=grid[0].arch, total_steps=p["steps"], num_envs=p["num_envs"],
-                       rollout_steps=p["rollout_steps"])
-    summary = sweep_ppo(out / "ppo_sweep", scenario, config, grid, seeds=p["seeds"],
-                        checkpoint_every=p["checkpoint_every"], log=log)
+        raise ReproduceError(f"ppo.configs = {list(p.configs)}: Table 5 indices are 1-24")
+    summary = sweep_ppo(out / "ppo_sweep", scenario, p.config(grid[0].arch), grid, seeds=p.seeds,
+                        checkpoint_every=p.checkpoint_every, log=log)
     best = summary["best"]
     head = {"configurations_escaping": summary["configurations_escaping"], "configurations": summary["configurations"],
             "best": None if best is None else {k: best[k] for k in ("index", "seed", "evasion_distance_m",
@@ -167,22 +287,22 @@ def _stage_ppo_sweep(scenario: Scenario, out: Path, b: dict, log) -> dict:
                                            ("PPO training curves (Fig. 9, PPO)", ["ppo_sweep/training_curves.png"])]}
 
 
-def _stage_sac_ddpg(scenario: Scenario, out: Path, b: dict, log) -> dict:
+def _stage_sac_ddpg(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     """SAC and DDPG at the baselines budget beside PPO (the sweep's best agent when there is one, else
     a PPO run at the same budget), with the paper's Fig. 9."""
     from evade.experiments.compare import compare
 
     best = out / "ppo_sweep" / "best"
     runs = {"ppo": best} if (best / "checkpoint.msgpack").exists() else {}
-    algos = ["ppo"] + [a for a in b["baselines"]["algos"] if a != "ppo"]
-    result = compare(out / "baselines", scenario, algos, steps=b["baselines"]["steps"], seed=0, runs=runs, log=log)
+    algos = ["ppo"] + [a for a in b.baselines.algos if a != "ppo"]
+    result = compare(out / "baselines", scenario, algos, steps=b.baselines.steps, seed=0, runs=runs, log=log)
     head = {r["algo"]: {k: r[k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped", "wall_s")}
             for r in result["rows"]}
     return {"headline": head, "sections": [("PPO, SAC and DDPG (Fig. 9)", ["baselines/comparison.md",
                                                                          "baselines/fig9.png"])]}
 
 
-def _stage_es(scenario: Scenario, out: Path, b: dict, log) -> dict:
+def _stage_es(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     """The ES refinement of the sweep's best agent: Table 6's setups (paper preset) or one refinement."""
     from evade.experiments.refine import RefineRequest, refine, refine_sweep_paper
     from evade.learners import checkpoint as ckpt
@@ -192,19 +312,18 @@ def _stage_es(scenario: Scenario, out: Path, b: dict, log) -> dict:
     if not (best / ckpt.FILENAME).exists():
         # No member escaped (e.g. the smoke preset): refine the first member; the search keeps the
         # best escaping candidate it finds, if any.
-        p = b["ppo"]
-        best = out / "ppo_sweep" / "runs" / f"c{min(p['configs']):02d}-s0"
+        best = out / "ppo_sweep" / "runs" / f"c{min(b.ppo.configs):02d}-s0"
         note = f"no PPO agent escaped; refining {best.name}, which does not escape"
         log(f"      {note}")
-    e = b["es"]
-    if e["setups"]:
-        summary = refine_sweep_paper(out / "es", str(best / ckpt.FILENAME), only=e["setups"], log=log)
+    e = b.es
+    if e.setups:
+        summary = refine_sweep_paper(out / "es", str(best / ckpt.FILENAME), only=list(e.setups), log=log)
         return {"headline": {k: summary[k] for k in ("evaluations", "wall_s") if k in summary},
                 "sections": [("ES refinement (Table 6)", ["es/table6.md"]),
                              ("ES record of the best setup (Table 7, Fig. 10) and commands (Fig. 11)",
                               ["es/table7.md", "es/fig10.png", "es/fig11.png"])]}
-    request = RefineRequest(agent=str((best / ckpt.FILENAME).resolve()), generations=e["generations"],
-                            candidates=e["candidates"], sigma=float(e["sigma"]))
+    request = RefineRequest(agent=str((best / ckpt.FILENAME).resolve()), generations=e.generations,
+                            candidates=e.candidates, sigma=e.sigma)
     summary = refine(out / "es", request, log=log)
     head = {k: summary[k] for k in ("start", "best", "evaluations", "wall_s") if k in summary}
     if note:
@@ -225,14 +344,14 @@ def _learned_agents(out: Path) -> dict[str, Path]:
     return {name: path for name, path in agents.items() if path.exists()}
 
 
-def _stage_optimum(scenario: Scenario, out: Path, b: dict, log) -> dict:
+def _stage_optimum(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     """Beyond the paper: the optimal open-loop escape, the classical baselines and every learned
     agent's gap to the optimum (evade optimize)."""
     from evade.experiments.evaluation import fly_agent, load_agent
     from evade.experiments.optimum import bound_violations, run_optimum_stage, write_gap_table
 
     flights = {name: fly_agent(load_agent(path)) for name, path in _learned_agents(out).items()}
-    config = optimize_config(b)
+    config = b.optimum.config()
     # The learned agents' flights seed starts: the optimum is then at least as good as each of them.
     warm = [t for t in flights.values() if t.outcome["escaped"]][: config.starts]
     stage = run_optimum_stage(scenario, out / "optimum", config, log, strict=False, warm_starts=warm)
@@ -253,7 +372,7 @@ def _stage_optimum(scenario: Scenario, out: Path, b: dict, log) -> dict:
                                             "to the optimum", paths)]}
 
 
-def _stage_robustness(scenario: Scenario, out: Path, b: dict, log) -> dict:
+def _stage_robustness(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     """Beyond the paper: a PPO agent trained over the robustness Domain (`evade train ppo
     --randomize`) against the paper-style agents on one held-out sample, and heatmaps of evasion
     distance over range x aspect (evade.experiments.robustness, docs/robustness.md)."""
@@ -263,9 +382,8 @@ def _stage_robustness(scenario: Scenario, out: Path, b: dict, log) -> dict:
     from evade.experiments.robustness import compare_robustness, robustness_grid
     from evade.experiments.training import train_ppo
     from evade.learners import checkpoint as ckpt
-    from evade.learners.ppo import PPOConfig
 
-    r = b["robustness"]
+    r = b.robustness
     rdir = out / "robustness"
     run = rdir / "randomized"
     domain = Domain()
@@ -274,15 +392,15 @@ def _stage_robustness(scenario: Scenario, out: Path, b: dict, log) -> dict:
         shutil.rmtree(run, ignore_errors=True)
         run.mkdir(parents=True)
         write_run_domain(run, domain)
-    config = PPOConfig(arch=(64, 64), total_steps=r["steps"], num_envs=r["num_envs"])
-    log(f"      training a randomised PPO agent (64x64, {r['steps']:,} steps) -> {run}")
-    train_ppo(run, scenario, config, 1e-3, 2.0, 0, resume=resume, env=EscapeEnv(domain=domain))
+    config = r.config()
+    log(f"      training a randomised PPO agent (64x64, {r.steps:,} steps) -> {run}")
+    train_ppo(run, scenario, config, config.lr0, config.k, 0, resume=resume, env=EscapeEnv(domain=domain))
     agents = {name: path for name, path in _learned_agents(out).items() if name in ("PPO (sweep best)", "ES-enhanced PPO")}
     if not agents:  # no PPO agent escaped (e.g. the smoke preset): the first member stands in
-        agents["PPO (first member)"] = out / "ppo_sweep" / "runs" / f"c{min(b['ppo']['configs']):02d}-s0"
+        agents["PPO (first member)"] = out / "ppo_sweep" / "runs" / f"c{min(b.ppo.configs):02d}-s0"
     agents["PPO randomised"] = run
-    result = compare_robustness(rdir, agents, samples=r["samples"], domain=domain, log=log)
-    shape = tuple(r["grid"])
+    result = compare_robustness(rdir, agents, samples=r.samples, domain=domain, log=log)
+    shape = r.grid
     figs = []
     for label in (next(iter(agents)), "PPO randomised"):
         sub = rdir / ("grid_" + re.sub(r"[^A-Za-z0-9]+", "_", label).strip("_").lower())
@@ -318,11 +436,11 @@ def reproduce(out_dir: Path, scenario: Scenario, preset: str = "quick", budget_f
               overrides: list[str] | None = None, force: list[str] | None = None,
               log: Callable[[str], None] = print) -> dict:
     out = Path(out_dir)
-    b = budgets(preset, budget_file, overrides)
+    b = load_budgets(preset, budget_file, overrides)
     for name in force or []:
         if name not in STAGES:
             raise ReproduceError(f"--force {name!r}: stages are {', '.join(STAGES)}")
-    request = {"preset": preset, "budgets": b, "scenario": scenario.config.to_dict()}
+    request = {"preset": preset, "budgets": b.to_dict(), "scenario": scenario.config.to_dict()}
     req_path = out / "reproduce.json"
     if req_path.exists():
         saved = json.loads(req_path.read_text())
@@ -361,7 +479,7 @@ def reproduce(out_dir: Path, scenario: Scenario, preset: str = "quick", budget_f
 
     log(f"[{n}/{n}] report: start")
     t0 = time.perf_counter()
-    summary = {"preset": preset, "budgets": b, "versions": report.versions(), "machine": report.machine(),
+    summary = {"preset": preset, "budgets": b.to_dict(), "versions": report.versions(), "machine": report.machine(),
                "scenario": scenario.config.to_dict(), "stages": records}
     report.write_report(out, summary)
     summary["stages"]["report"] = {"status": "done", "wall_s": round(time.perf_counter() - t0, 2)}

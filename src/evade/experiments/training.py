@@ -1,15 +1,16 @@
-"""Training runs on disk, the same for every learner (PPO, SAC, DDPG): chunks of updates, per-episode
-metrics (CSV), checkpoints, resume, progress, and optionally the deterministic policy evaluated as it
-trains.
+"""Training runs on disk, the same for every learner (PPO, SAC, DDPG) and for one run or a sweep's
+group of runs: one loop (`train_loop`) of compiled chunks of updates, per-episode metrics (CSV),
+checkpoints, resume, progress, and optionally the deterministic policy evaluated as it trains.
 
 A run directory holds `run.json` (what was asked), `checkpoint.msgpack` (the whole training state,
 written every `checkpoint_every` updates; for SAC and DDPG it includes the replay buffer) and
 `episodes.csv` (one row per finished training episode). With `eval_every`, also `evaluations.csv`
 (the deterministic policy flown through the scenario every `eval_every` updates and at the end) and
-`best.msgpack` (the state whose evaluation ranked best by `evaluation.outcome_rank`, the paper's
-objective). A resumed run continues from the checkpoint and is bitwise the run that was never
+`best.msgpack` (the state whose evaluation ranked best by evade.engagement.outcome.rank, the
+paper's objective). A resumed run continues from the checkpoint and is bitwise the run that was never
 stopped (on CPU): the same chunks of the same compiled function, from the same state. The
-checkpoint's metadata carries `wall_s`, the training time summed over the run's sessions.
+checkpoint's metadata carries `wall_s`, the training time (chunks, evaluations and files) summed over
+the run's sessions.
 
 A learner here is anything with PPO's interface: `config` (`total_steps`, `batch_size` = environment
 steps per update, `num_updates`, `to_dict()`), `env`, `init(key, env_params, schedule)`,
@@ -22,7 +23,6 @@ from __future__ import annotations
 import csv
 import functools
 import json
-import sys
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -31,12 +31,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evade.engagement import outcome as objective
 from evade.engagement.scenario import Scenario
 from evade.environment.env import EscapeEnv
-from evade.engagement import outcome as objective
+from evade.experiments.progress import Progress
 from evade.files import atomic_write
-from evade.learners import flight
 from evade.learners import checkpoint as ckpt
+from evade.learners import flight
 from evade.learners.common import Schedule
 from evade.learners.ppo import PPO, PPOConfig
 from evade.learners.registry import algo_name
@@ -228,7 +229,7 @@ def train_loop(learner, scenario: Scenario, members: list[Member], state_path: P
 
     total = config.num_updates if stop_after_updates is None else min(config.num_updates, stop_after_updates)
     steps = config.batch_size * len(members)
-    bar = _Progress(config.num_updates * steps, updates(ts) * steps, progress)
+    bar = Progress(config.num_updates * steps, updates(ts) * steps, progress)
     while updates(ts) < total:
         first = updates(ts)
         n = min(checkpoint_every - first % checkpoint_every, total - first)
@@ -272,7 +273,7 @@ def train_loop(learner, scenario: Scenario, members: list[Member], state_path: P
         seconds = time.perf_counter() - t0  # the chunk, its evaluation and its files
         wall_s += seconds
         latest = max((r[-1] for r in rows if r), key=lambda r: r[2], default=None)
-        bar.advance(n * steps, seconds, latest)
+        bar.advance(n * steps, seconds, None if latest is None else dict(zip(EPISODE_COLUMNS, latest)))
     bar.close()
     return {"state": ts, "updates": updates(ts), "episodes": [len(r) for r in rows], "wall_s": wall_s,
             "best": best, "evaluations": evals}
@@ -318,29 +319,31 @@ def train_ppo(out: Path, scenario: Scenario, config: PPOConfig, lr0: float, k: f
                      eval_every=eval_every)
 
 
-class _Progress:
-    """steps/s, ETA, and the latest episode's evasion distance and residual velocity, on stderr."""
+def randomized_env(out: Path, randomize: bool, resume: bool) -> EscapeEnv | None:
+    """`evade train ppo --randomize`: the environment over the robustness Domain (None without it),
+    recorded beside the run's checkpoint (randomization.json) so that loading and resuming rebuild it.
+    A resume must agree with how the run was started (CheckpointError otherwise)."""
+    from evade.environment.randomize import Domain
+    from evade.experiments.evaluation import DOMAIN_FILENAME, run_domain, write_run_domain
 
-    def __init__(self, total: int, done: int, enabled: bool):
-        self.total, self.done, self.enabled = total, done, enabled
-        self.rates: list[float] = []
-
-    def advance(self, steps: int, seconds: float, last_row) -> None:
-        self.done += steps
-        self.rates.append(steps / max(seconds, 1e-9))
-        if not self.enabled:
-            return
-        rate = float(np.median(self.rates[-5:]))
-        eta = (self.total - self.done) / rate if rate else float("inf")
-        frac = self.done / self.total
-        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        latest = (f"evasion {last_row[3]:7.2f} m  residual {last_row[4]:6.2f} m/s" if last_row else "no episode yet")
-        print(f"\r[{bar}] {self.done:>9,}/{self.total:,} steps  {rate:8,.0f} steps/s  ETA {eta:6.0f} s  {latest}",
-              end="", file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.enabled:
-            print(file=sys.stderr, flush=True)
+    out = Path(out)
+    domain = Domain() if randomize else None
+    recorded = run_domain(out)
+    if (out / ckpt.FILENAME).exists():
+        if resume and recorded != domain:
+            how = "without --randomize" if recorded is None else "with --randomize"
+            if recorded is not None and domain is not None:
+                how = "over another randomisation domain (its randomization.json)"
+            raise ckpt.CheckpointError(f"{out} was trained {how}; resume it the way it was started")
+        return None if domain is None else EscapeEnv(domain=domain)
+    others = [p for p in out.iterdir() if p.name != DOMAIN_FILENAME] if out.is_dir() else []
+    if resume and others:
+        return None if domain is None else EscapeEnv(domain=domain)  # train_run refuses it, by name
+    if domain is None:
+        (out / DOMAIN_FILENAME).unlink(missing_ok=True)  # left by a randomised start that never checkpointed
+        return None
+    write_run_domain(out, domain)
+    return EscapeEnv(domain=domain)
 
 
 def randomized_env(out: Path, randomize: bool, resume: bool) -> EscapeEnv | None:
@@ -348,7 +351,7 @@ def randomized_env(out: Path, randomize: bool, resume: bool) -> EscapeEnv | None
     recorded beside the run's checkpoint (randomization.json) so that loading and resuming rebuild it.
     A resume must agree with how the run was started (CheckpointError otherwise)."""
     from evade.environment.randomize import Domain
-    from evade.experiments.evaluation import DOMAIN_FILENAME, run_domain, write_run_domain
+    from evade.learners.registry import DOMAIN_FILENAME, run_domain, write_run_domain
 
     out = Path(out)
     domain = Domain() if randomize else None

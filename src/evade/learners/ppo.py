@@ -81,8 +81,8 @@ class PPOConfig(LearnerConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.batch_size % self.minibatches:
-            raise ValueError(f"ppo.minibatches = {self.minibatches} must divide num_envs * rollout_steps "
-                             f"= {self.batch_size}")
+            raise ValueError(f"ppo.minibatches = {self.minibatches} must divide the batch, num_envs * "
+                             f"rollout_steps ({self.batch_size})")
         if self.final_log_std is not None and (not isinstance(self.final_log_std, (int, float))
                                                or isinstance(self.final_log_std, bool)):
             raise ValueError(f"ppo.final_log_std = {self.final_log_std!r} must be a number or None")
