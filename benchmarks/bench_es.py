@@ -48,15 +48,15 @@ CONSTANT_ACTION = (0.54, 0.0)
 def synthetic_agent():
     from evade.engagement.scenario import build_scenario
     from evade.environment.env import EscapeEnv
-    from evade.experiments.evaluation import Agent
-    from evade.learners.common import Schedule
+    from evade.learners.registry import Agent
+    from evade.learners.common import LearningRateSchedule
     from evade.learners.ppo import PPO, PPOConfig
 
     scenario = build_scenario()
     env = EscapeEnv()
     learner = PPO(PPOConfig(arch=(256, 256, 256)), env)
     ts = jax.jit(learner.init)(jax.random.PRNGKey(0), env.default_params(scenario),
-                               Schedule(jnp.float32(1e-3), jnp.float32(2.0)))
+                               LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0)))
     out = ts.params["actor"]["params"]["MLP_0"]["Dense_3"]
     out["bias"] = jnp.asarray(CONSTANT_ACTION, jnp.float32)
     return Agent(learner, ts.params, ts.obs_norm, scenario, {}, Path("synthetic"))
@@ -141,7 +141,7 @@ def main() -> None:
 
     load_start = os.getloadavg()[0]
     if args.agent:
-        from evade.experiments.evaluation import load_agent
+        from evade.learners.registry import load_agent
 
         agent = load_agent(args.agent)
     else:

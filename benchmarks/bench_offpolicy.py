@@ -36,8 +36,8 @@ from _common import machine_info, peak_rss_mib, report  # noqa: E402
 from evade.engagement.scenario import build_scenario  # noqa: E402
 from evade.environment.env import EscapeEnv, reward_params  # noqa: E402
 from evade.environment.gym import EscapeGymEnv  # noqa: E402
-from evade.experiments.evaluation import evaluate_params  # noqa: E402
-from evade.learners.common import Schedule  # noqa: E402
+from evade.learners.flight import evaluate_params  # noqa: E402
+from evade.learners.common import LearningRateSchedule  # noqa: E402
 from evade.learners.ddpg import DDPG, DDPGConfig  # noqa: E402
 from evade.learners.sac import SAC, SACConfig  # noqa: E402
 
@@ -55,7 +55,7 @@ def ours(scenario, algo: str, steps: int) -> dict:
     env = EscapeEnv()
     learner = cls(config, env)
     params = env.default_params(scenario)
-    schedule = Schedule(jnp.float32(LR[algo]), jnp.float32(0.0))
+    schedule = LearningRateSchedule(jnp.float32(LR[algo]), jnp.float32(0.0))
     ts = jax.jit(learner.init)(jax.random.PRNGKey(0), params, schedule)
     chunk = jax.jit(learner.train_chunk, static_argnums=3)
     t0 = time.perf_counter()

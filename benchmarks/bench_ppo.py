@@ -32,8 +32,8 @@ from _common import machine_info, peak_rss_mib, report  # noqa: E402
 from evade.engagement.scenario import build_scenario  # noqa: E402
 from evade.environment.env import EscapeEnv, reward_params  # noqa: E402
 from evade.environment.gym import EscapeGymEnv  # noqa: E402
-from evade.experiments.evaluation import _fly  # noqa: E402
-from evade.learners.ppo import PPO, PPOConfig, Schedule  # noqa: E402
+from evade.learners.flight import evaluate_params  # noqa: E402
+from evade.learners.ppo import PPO, PPOConfig, LearningRateSchedule  # noqa: E402
 
 ARCHS = {"64x2": (64, 64), "256x3": (256, 256, 256)}
 LR0, K = 1e-3, 2.0
@@ -44,7 +44,7 @@ def ours(scenario, arch, steps: int, chunk_updates: int) -> dict:
     env = EscapeEnv()
     learner = PPO(config, env)
     params = env.default_params(scenario)
-    schedule = Schedule(jnp.float32(LR0), jnp.float32(K))
+    schedule = LearningRateSchedule(jnp.float32(LR0), jnp.float32(K))
     ts = jax.jit(learner.init)(jax.random.PRNGKey(0), params, schedule)
     chunk = jax.jit(learner.train_chunk, static_argnums=3)
     t0 = time.perf_counter()
@@ -58,7 +58,7 @@ def ours(scenario, arch, steps: int, chunk_updates: int) -> dict:
         jax.block_until_ready(ts.params)
         rates.append(chunk_updates * config.batch_size / (time.perf_counter() - t0))
     wall = time.perf_counter() - t_all
-    _, _, info = _fly(learner, params, ts.params, ts.obs_norm, scenario.config.max_steps)
+    info = evaluate_params(learner, scenario, ts.params, ts.obs_norm)
     o = {k: float(info[k]) for k in ("evasion_distance_m", "residual_velocity_mps")}
     o["escaped"] = bool(info["escaped"])
     return {"steps": int(ts.update) * config.batch_size, "steps_per_s": statistics.median(rates),

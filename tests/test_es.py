@@ -21,11 +21,12 @@ from evade.engagement.scenario import build_scenario
 from evade.engagement.simulate import Outcome
 from evade.environment.env import EscapeEnv
 from evade.experiments import refine as rf
-from evade.experiments.evaluation import fly_agent, load_agent
+from evade.learners.flight import fly_agent
+from evade.learners.registry import load_agent
 from evade.experiments.training import _meta
 from evade.learners import checkpoint as ckpt
 from evade.learners import es
-from evade.learners.common import Schedule
+from evade.learners.common import LearningRateSchedule
 from evade.learners.ppo import PPO, PPOConfig
 
 CONFIG = PPOConfig(arch=(16, 16), total_steps=4 * 8 * 16, num_envs=8, rollout_steps=16, minibatches=2, epochs=2)
@@ -39,7 +40,7 @@ def start(tmp_path_factory):
     scenario = build_scenario()
     env = EscapeEnv()
     learner = PPO(CONFIG, env)
-    schedule = Schedule(jnp.float32(1e-3), jnp.float32(2.0))
+    schedule = LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0))
     ts = jax.jit(learner.init)(jax.random.PRNGKey(0), env.default_params(scenario), schedule)
     out_layer = ts.params["actor"]["params"]["MLP_0"]["Dense_2"]
     out_layer["kernel"] = jnp.zeros_like(out_layer["kernel"])

@@ -11,7 +11,8 @@ from evade.cli import main
 from evade.engagement.scenario import build_scenario
 from evade.environment.env import EscapeEnv, observation
 from evade.experiments import export
-from evade.experiments.evaluation import fly_agent, load_agent
+from evade.learners.flight import fly_agent
+from evade.learners.registry import load_agent
 from evade.experiments.training import train_ppo
 from evade.learners.ddpg import DDPG, DDPGConfig
 from evade.learners.ppo import PPOConfig

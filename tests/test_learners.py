@@ -15,7 +15,7 @@ from evade.environment.env import EscapeEnv
 from evade.experiments.training import RunError, train_ppo
 from evade.learners import checkpoint as ckpt
 from evade.learners.networks import parse_arch
-from evade.learners.ppo import PPO, PPOConfig, Schedule, Transition, learning_rate
+from evade.learners.ppo import PPO, PPOConfig, LearningRateSchedule, Transition, learning_rate
 
 TINY = PPOConfig(arch=(16, 16), total_steps=4 * 8 * 16, num_envs=8, rollout_steps=16, minibatches=2, epochs=2)
 
@@ -26,10 +26,10 @@ def scenario():
 
 
 def test_learning_rate_is_eq_14():
-    s = Schedule(jnp.float32(1e-3), jnp.float32(2.0))
+    s = LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0))
     assert float(learning_rate(s, 0, 3_500_000)) == pytest.approx(1e-3)
     assert float(learning_rate(s, 1_750_000, 3_500_000)) == pytest.approx(1e-3 * 0.5**2)
-    s3 = Schedule(jnp.float32(1e-4), jnp.float32(3.0))
+    s3 = LearningRateSchedule(jnp.float32(1e-4), jnp.float32(3.0))
     assert float(learning_rate(s3, 2_625_000, 3_500_000)) == pytest.approx(1e-4 * 0.25**3)
     assert float(learning_rate(s3, 3_500_000, 3_500_000)) == 0.0
 

@@ -18,12 +18,14 @@ from evade.cli import main
 from evade.engagement.scenario import build_scenario
 from evade.environment.env import EscapeEnv
 from evade.experiments.compare import compare
-from evade.experiments.evaluation import fly_agent, load_agent, outcome_rank
+from evade.engagement.outcome import rank as outcome_rank
+from evade.learners.flight import fly_agent
+from evade.learners.registry import load_agent
 from evade.experiments.figures import plot_fig9
 from evade.experiments.training import RunError, train_run
 from evade.learners import checkpoint as ckpt
 from evade.learners import replay
-from evade.learners.common import Schedule
+from evade.learners.common import LearningRateSchedule
 from evade.learners.ddpg import DDPG, DDPGConfig, ou_step
 from evade.learners.offpolicy import adam_step, polyak
 from evade.learners.sac import SAC, SACConfig, alpha_loss, squashed_log_prob, squashed_sample
@@ -33,7 +35,7 @@ SMALL = dict(arch=(16, 16), critic_arch=(16, 16), total_steps=4 * 2 * 320, num_e
              gradient_steps=1, minibatch_size=32, buffer_size=1000, learning_starts=200)
 SAC_TINY = SACConfig(**SMALL)
 DDPG_TINY = DDPGConfig(**SMALL)
-SCHEDULE = Schedule(jnp.float32(1e-3), jnp.float32(0.0))
+SCHEDULE = LearningRateSchedule(jnp.float32(1e-3), jnp.float32(0.0))
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from evade.learners import flight
 from evade.learners.flight import evaluate_params
 from evade.learners.registry import DOMAIN_FILENAME, Agent, load_agent, write_run_domain
 from evade.learners import checkpoint as ckpt
-from evade.learners.common import Schedule as LRSchedule
+from evade.learners.common import LearningRateSchedule as LRSchedule
 from evade.learners.ppo import PPO, PPOConfig
 
 try:  # tests/ on sys.path (pytest's default rootdir-relative import, no tests/__init__.py)

@@ -107,7 +107,9 @@ def test_table5_puts_the_paper_beside_ours_and_best_is_the_rule(small_sweep):
 def test_each_member_is_judged_by_its_best_evaluation(small_sweep):
     """Every update each member's deterministic policy is flown (batched); members.csv reports the
     best by the paper's objective, which is the state saved in best.msgpack and flown again."""
-    from evade.experiments.evaluation import evaluate_params, load_agent, outcome_rank
+    from evade.engagement.outcome import rank as outcome_rank
+    from evade.learners.flight import evaluate_params
+    from evade.learners.registry import load_agent
 
     out, grid, _ = small_sweep
     with open(out / "members.csv") as f:

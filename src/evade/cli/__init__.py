@@ -10,6 +10,7 @@ no flag itself."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -105,7 +106,7 @@ def _print_outcome(out: dict, as_json: bool, title: str) -> None:
 def cmd_train(args) -> int:
     """`evade train ppo|sac|ddpg`: one run of a learner (evade.experiments.training.train_run)."""
     from evade.environment.env import EscapeEnv
-    from evade.experiments.evaluation import LEARNERS
+    from evade.learners.registry import LEARNERS
     from evade.experiments.training import RunError, randomized_env, train_run
     from evade.learners.checkpoint import CheckpointError
 
@@ -170,13 +171,16 @@ def cmd_compare(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from evade.experiments import figures
-    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
     from evade.learners.checkpoint import CheckpointError
 
     try:
         agent = load_agent(args.agent)
     except CheckpointError as err:
         raise UsageError(str(err)) from err
+    if args.scenario:  # judged by another scenario (its capture radius, its engagement)
+        agent = dataclasses.replace(agent, scenario=_load_scenario(args.scenario))
     _log(f"evade evaluate: {agent.path} (update {agent.meta.get('update')})")
     traj = fly_agent(agent)
     if args.plot:
@@ -240,19 +244,25 @@ def cmd_robustness(args) -> int:
         raise UsageError(str(err)) from err
     out = Path(args.out)
     try:
+        agents = dict(specs)
+        if args.scenario:  # judged by another scenario (its capture radius, its engagement)
+            from evade.learners.registry import load_agent
+
+            scenario = _load_scenario(args.scenario)
+            agents = {label: load_agent(path, scenario) for label, path in specs.items()}
         if len(specs) > 1:
             _log(f"evade robustness: {len(specs)} agents on {samples} engagements (seed {args.seed}) -> {out}")
-            result = rb.compare_robustness(out, specs, samples, args.seed, log=_log)
+            result = rb.compare_robustness(out, agents, samples, args.seed, log=_log)
             report = {"agents": [_json_safe(r) for r in result["rows"]]}
         elif args.grid:
             (path,) = specs.values()
             _log(f"evade robustness: {path}, {shape[0]}x{shape[1]} range x aspect grid -> {out}")
-            result = rb.robustness_grid(path, out, shape, log=_log)
+            result = rb.robustness_grid(agents[next(iter(agents))], out, shape, log=_log)
             report = {"agent": path, "grid": list(shape), "summary": _json_safe(result["summary"])}
         else:
             (path,) = specs.values()
             _log(f"evade robustness: {path}, {samples} engagements (seed {args.seed}) -> {out}")
-            result = rb.robustness(path, out, samples, args.seed, log=_log)
+            result = rb.robustness(agents[next(iter(agents))], out, samples, args.seed, log=_log)
             report = {"agent": path, "samples": samples, "seed": args.seed, "summary": _json_safe(result["summary"])}
     except (rb.RobustnessError, CheckpointError) as err:
         raise UsageError(str(err)) from err
@@ -385,7 +395,7 @@ def cmd_optimize(args) -> int:
     except (OptimumError, OptimizeError) as err:
         raise UsageError(str(err)) from err
     if args.schedule_out:
-        from evade.experiments.tables import atomic_write
+        from evade.files import atomic_write
 
         atomic_write(Path(args.schedule_out), json.dumps(best.schedule.to_dict()) + "\n")
         _log(f"wrote {args.schedule_out} ({len(best.schedule.t_s)} per-step targets; evade simulate --schedule "
@@ -396,7 +406,7 @@ def cmd_optimize(args) -> int:
 
 def cmd_export(args) -> int:
     """`evade export`: a trained agent's actor alone, as ONNX or .npz."""
-    from evade.experiments.evaluation import load_agent
+    from evade.learners.registry import load_agent
     from evade.experiments.export import ExportError, export_agent
     from evade.learners.checkpoint import CheckpointError
 

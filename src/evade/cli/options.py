@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from evade.experiments import robustness as rb
-from evade.experiments.evaluation import LEARNERS
+from evade.learners.registry import LEARNERS
 from evade.learners.config import LearnerConfig
 
 
@@ -97,8 +97,9 @@ class SweepPPO(Checkpoints, Scenario, Out):
 
 
 @dataclass(kw_only=True)
-class Evaluate(AgentPath, Json, Plot):
-    pass
+class Evaluate(AgentPath, Scenario, Json, Plot):
+    scenario: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
+    """Fly (and judge) the agent in this scenario instead of the one it was trained on."""
 
 
 @dataclass(kw_only=True)
@@ -179,6 +180,8 @@ class Robustness(Json):
     """Seed of the sample (its stream is one no training run draws from)."""
     out: str = field(default="robustness", metadata={"metavar": "DIR"})
     """Output folder."""
+    scenario: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
+    """Fly (and judge) the agents in this scenario instead of the ones they were trained on."""
 
 
 @dataclass(kw_only=True)

@@ -2,9 +2,10 @@
 
 Every learner trains with the same training reward, the same environment-step budget and the same
 seed (or a finished run is taken as it is, `runs={"ppo": path}`), each with its own usual
-hyper-parameters (`DEFAULTS`; docs/offpolicy.md). The deterministic policy is evaluated every
-`eval_every` updates; a learner's result is its best evaluation by the paper's objective
-(`evaluation.outcome_rank`: an escape beats a capture, then the residual velocity).
+hyper-parameters (each config's defaults, eq. 14's l_B and k included; docs/offpolicy.md). The
+deterministic policy is evaluated every `eval_every` updates; a learner's result is its best
+evaluation by the paper's objective (evade.engagement.outcome.rank: an escape beats a capture, then
+the residual velocity).
 
 Layout of `--out DIR`:
 - `compare.json`: the request; a rerun with the same request resumes the runs, another is refused.
@@ -25,37 +26,32 @@ from typing import Callable
 from evade.experiments.paper import paper_tables
 from evade.experiments.tables import atomic_write, write_table
 
-DEFAULTS = {"ppo": (1e-3, 2.0), "sac": (3e-4, 0.0), "ddpg": (1e-3, 0.0)}
-"""(l_B, k) of eq. 14 per learner: PPO the paper's best configuration (Table 5, no. 6); SAC and DDPG
-their algorithms' usual constant rates (SB3's defaults)."""
-
-
 class CompareError(ValueError):
     """A comparison cannot run as asked (unknown learner, a different request in --out, a bad run)."""
 
 
 def make_learner(algo: str, steps: int):
-    """Each learner's default config (the 256x256x256 actor of Table 5's best) at `steps` env steps."""
+    """Each learner's default config (the 256x256x256 actor of Table 5's best, its own l_B and k of
+    eq. 14: PPO's the paper's best configuration, SAC's and DDPG's their usual constant rates) at
+    `steps` env steps."""
     from evade.environment.env import EscapeEnv
-    from evade.experiments.evaluation import LEARNERS
+    from evade.learners.registry import LEARNERS
 
     cls, config_cls = LEARNERS[algo]
     return cls(config_cls(total_steps=steps), EscapeEnv())
 
 
 def _train(out: Path, algo: str, scenario, steps: int, seed: int, checkpoint_every: int, eval_every: int, log):
-    import jax.numpy as jnp
-
     from evade.experiments.training import train_run
     from evade.learners import checkpoint as ckpt
-    from evade.learners.common import Schedule
 
-    lr0, k = DEFAULTS[algo]
     learner = make_learner(algo, steps)
+    lr0, k = learner.config.lr0, learner.config.k
     run_dir = out / "runs" / algo
     resume = (run_dir / ckpt.FILENAME).exists()
-    log(f"[{algo}] {'resuming' if resume else 'training'} {steps:,} steps, seed {seed}, lr0 {lr0:g}, k {k:g} -> {run_dir}")
-    result = train_run(run_dir, learner, scenario, Schedule(jnp.float32(lr0), jnp.float32(k)), seed, resume=resume,
+    log(f"[{algo}] {'resuming' if resume else 'training'} {steps:,} steps, seed {seed}, lr0 {lr0:g}, k {k:g} "
+        f"-> {run_dir}")
+    result = train_run(run_dir, learner, scenario, learner.config.schedule, seed, resume=resume,
                        checkpoint_every=checkpoint_every, eval_every=eval_every)
     log(f"[{algo}] done: {result['episodes']} episodes in {result['wall_s']:.0f} s")
     return run_dir
@@ -76,7 +72,9 @@ def _check_run(run_dir: Path, algo: str) -> dict:
 
 def describe_run(run_dir: Path, algo: str) -> dict:
     """A finished run's result: best and final evaluation, episodes, wall time and budget."""
-    from evade.experiments.evaluation import fly_agent, load_agent, outcome_rank
+    from evade.engagement.outcome import rank as outcome_rank
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
     from evade.experiments.training import read_evaluations
 
     run_dir = Path(run_dir)
@@ -118,7 +116,7 @@ def compare(out: Path, scenario, algos: list[str], steps: int = 3_500_000, seed:
             runs: dict[str, Path] | None = None, checkpoint_every: int = 10, eval_every: int = 10, window: int = 20,
             log: Callable[[str], None] = print) -> dict:
     """Train (or resume, or take) every learner, then write the table, Fig. 9 and summary.json."""
-    from evade.experiments.evaluation import LEARNERS
+    from evade.learners.registry import LEARNERS
 
     out = Path(out)
     runs = {k: Path(v) for k, v in (runs or {}).items()}

@@ -101,7 +101,7 @@ def actor_arrays(learner, params: dict, obs_norm=None, meta: dict | None = None)
 
 
 def agent_arrays(agent) -> ActorArrays:
-    """`actor_arrays` of a loaded agent (`evade.experiments.evaluation.load_agent`), with the run's
+    """`actor_arrays` of a loaded agent (`evade.learners.registry.load_agent`), with the run's
     description as metadata."""
     meta = {"source": str(agent.path), "algo": agent.algo, "update": agent.meta.get("update"),
             "observation": "8 float32: relative position (launch axes) / 2000 m, relative velocity / 200 m/s, "

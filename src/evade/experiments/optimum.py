@@ -205,7 +205,8 @@ def warm_starts(paths: list[str], scenario: Scenario) -> list:
     (a run directory or checkpoint) flown deterministically; each flight's commands seed one start.
     OptimumError names the path that cannot be used."""
     from evade.engagement.schedule import ScheduleError
-    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
     from evade.learners.checkpoint import CheckpointError
 
     efv = scenario.config.efv

@@ -235,7 +235,8 @@ def refine(out: Path, request: RefineRequest, chunk: int | None = None, devices:
     import jax
     import jax.numpy as jnp
 
-    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
     from evade.learners import checkpoint as ckpt
     from evade.learners import es
 
@@ -428,7 +429,8 @@ def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "
     """Table 6's setups from one start (all with the same seed: common random numbers, so setups
     that differ only in sigma try the same directions). Writes table6, table7 (the best setup's
     record beside the paper's), fig10.png, fig11.png and best/."""
-    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
 
     out = Path(out)
     setups = paper_setups()

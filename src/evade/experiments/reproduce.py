@@ -347,7 +347,8 @@ def _learned_agents(out: Path) -> dict[str, Path]:
 def _stage_optimum(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     """Beyond the paper: the optimal open-loop escape, the classical baselines and every learned
     agent's gap to the optimum (evade optimize)."""
-    from evade.experiments.evaluation import fly_agent, load_agent
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
     from evade.experiments.optimum import bound_violations, run_optimum_stage, write_gap_table
 
     flights = {name: fly_agent(load_agent(path)) for name, path in _learned_agents(out).items()}
@@ -378,7 +379,7 @@ def _stage_robustness(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     distance over range x aspect (evade.experiments.robustness, docs/robustness.md)."""
     from evade.environment.env import EscapeEnv
     from evade.environment.randomize import Domain
-    from evade.experiments.evaluation import write_run_domain
+    from evade.learners.registry import write_run_domain
     from evade.experiments.robustness import compare_robustness, robustness_grid
     from evade.experiments.training import train_ppo
     from evade.learners import checkpoint as ckpt

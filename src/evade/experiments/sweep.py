@@ -76,7 +76,7 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
     from evade.environment.env import EscapeEnv
     from evade.experiments import training
     from evade.learners import checkpoint as ckpt
-    from evade.learners.ppo import PPO, PPOConfig, Schedule
+    from evade.learners.ppo import PPO, PPOConfig, LearningRateSchedule
 
     group_dir = Path(group_dir)
     spec = json.loads((group_dir / "spec.json").read_text())
@@ -88,7 +88,7 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
     learner = PPO(config, env)
     members = []
     for m in spec["members"]:
-        schedule = Schedule(jnp.float32(m["lr0"]), jnp.float32(m["k"]))
+        schedule = LearningRateSchedule(jnp.float32(m["lr0"]), jnp.float32(m["k"]))
         members.append(training.Member(Path(spec["runs_dir"]) / member_name(m["index"], m["seed"]), schedule,
                                        m["seed"], training._meta(config, schedule, m["seed"], scenario, env)))
     result = training.train_loop(learner, scenario, members, group_dir / ckpt.FILENAME, {"spec": spec},

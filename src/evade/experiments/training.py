@@ -38,7 +38,7 @@ from evade.experiments.progress import Progress
 from evade.files import atomic_write
 from evade.learners import checkpoint as ckpt
 from evade.learners import flight
-from evade.learners.common import Schedule
+from evade.learners.common import LearningRateSchedule
 from evade.learners.ppo import PPO, PPOConfig
 from evade.learners.registry import algo_name
 
@@ -54,7 +54,7 @@ class RunError(ValueError):
     """A run directory cannot be used as asked (exists without --resume, or differs from the request)."""
 
 
-def _meta(config, schedule: Schedule, seed: int, scenario: Scenario, env: EscapeEnv, algo: str = "ppo") -> dict:
+def _meta(config, schedule: LearningRateSchedule, seed: int, scenario: Scenario, env: EscapeEnv, algo: str = "ppo") -> dict:
     return {
         "algo": algo,
         "config": config.to_dict(),
@@ -166,7 +166,7 @@ class Member(NamedTuple):
     """One run of a training loop: its directory, eq. 14 schedule (scalars), seed and run metadata."""
 
     out: Path
-    schedule: Schedule
+    schedule: LearningRateSchedule
     seed: int
     meta: dict
 
@@ -191,7 +191,7 @@ def train_loop(learner, scenario: Scenario, members: list[Member], state_path: P
     env_params = learner.env.default_params(scenario)
     init, chunk = compiled(learner, batched)
     if batched:
-        schedule = Schedule(jnp.asarray([m.schedule.lr0 for m in members], jnp.float32),
+        schedule = LearningRateSchedule(jnp.asarray([m.schedule.lr0 for m in members], jnp.float32),
                             jnp.asarray([m.schedule.k for m in members], jnp.float32))
         template = init([jax.random.PRNGKey(m.seed) for m in members], env_params, schedule)
     else:
@@ -287,7 +287,7 @@ def _differs(path: Path, key: str, saved, asked) -> str:
     return f"{path} belongs to a different request ({key}); choose another --out"
 
 
-def train_run(out: Path, learner, scenario: Scenario, schedule: Schedule, seed: int, resume: bool = False,
+def train_run(out: Path, learner, scenario: Scenario, schedule: LearningRateSchedule, seed: int, resume: bool = False,
               checkpoint_every: int = 10, progress: bool = True, stop_after_updates: int | None = None,
               eval_every: int | None = None) -> dict:
     """Train `learner` (PPO, SAC or DDPG) into `out`, or continue the run there with `resume`
@@ -314,36 +314,9 @@ def train_ppo(out: Path, scenario: Scenario, config: PPOConfig, lr0: float, k: f
               progress: bool = True, stop_after_updates: int | None = None, eval_every: int | None = None) -> dict:
     """Train one PPO agent into `out` (`train_run` with PPO)."""
     learner = PPO(config, env or EscapeEnv())
-    return train_run(out, learner, scenario, Schedule(jnp.float32(lr0), jnp.float32(k)), seed, resume=resume,
+    return train_run(out, learner, scenario, LearningRateSchedule(jnp.float32(lr0), jnp.float32(k)), seed, resume=resume,
                      checkpoint_every=checkpoint_every, progress=progress, stop_after_updates=stop_after_updates,
                      eval_every=eval_every)
-
-
-def randomized_env(out: Path, randomize: bool, resume: bool) -> EscapeEnv | None:
-    """`evade train ppo --randomize`: the environment over the robustness Domain (None without it),
-    recorded beside the run's checkpoint (randomization.json) so that loading and resuming rebuild it.
-    A resume must agree with how the run was started (CheckpointError otherwise)."""
-    from evade.environment.randomize import Domain
-    from evade.experiments.evaluation import DOMAIN_FILENAME, run_domain, write_run_domain
-
-    out = Path(out)
-    domain = Domain() if randomize else None
-    recorded = run_domain(out)
-    if (out / ckpt.FILENAME).exists():
-        if resume and recorded != domain:
-            how = "without --randomize" if recorded is None else "with --randomize"
-            if recorded is not None and domain is not None:
-                how = "over another randomisation domain (its randomization.json)"
-            raise ckpt.CheckpointError(f"{out} was trained {how}; resume it the way it was started")
-        return None if domain is None else EscapeEnv(domain=domain)
-    others = [p for p in out.iterdir() if p.name != DOMAIN_FILENAME] if out.is_dir() else []
-    if resume and others:
-        return None if domain is None else EscapeEnv(domain=domain)  # train_run refuses it, by name
-    if domain is None:
-        (out / DOMAIN_FILENAME).unlink(missing_ok=True)  # left by a randomised start that never checkpointed
-        return None
-    write_run_domain(out, domain)
-    return EscapeEnv(domain=domain)
 
 
 def randomized_env(out: Path, randomize: bool, resume: bool) -> EscapeEnv | None:

@@ -15,14 +15,14 @@ import jax.numpy as jnp
 from evade.environment.env import EnvParams, reward_params
 
 
-class Schedule(NamedTuple):
+class LearningRateSchedule(NamedTuple):
     """Eq. 14's l_B and k, as data (a batch of them vmaps)."""
 
     lr0: jnp.ndarray
     k: jnp.ndarray
 
 
-def learning_rate(schedule: Schedule, env_steps, total_steps):
+def learning_rate(schedule: LearningRateSchedule, env_steps, total_steps):
     """Eq. 14: l_C = l_B ((S_T - S_E)/S_T)^k, S_E counted in environment steps."""
     frac = jnp.clip((total_steps - env_steps) / total_steps, 0.0, 1.0)
     return schedule.lr0 * frac**schedule.k

@@ -6,7 +6,7 @@ As CleanRL's `Args`, a field's docstring is its documentation and its `evade tra
 (evade.cli builds the flags from these fields); an error names the field as `<name>.<field> = value`,
 which the CLI reports as the flag that set it.
 
-The schedule (`lr0`, `k`) is data to the compiled program (`evade.learners.common.Schedule`: a batch
+The schedule (`lr0`, `k`) is data to the compiled program (`evade.learners.common.LearningRateSchedule`: a batch
 of schedules vmaps), so it is left out of equality and hashing, and out of `to_dict()` (a run records
 it beside the config, as `lr0` and `k`): learners that differ only in their schedule share one
 compilation, and a run's recorded config is the one older versions wrote.
@@ -21,7 +21,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 
 from evade.environment.env import PV_MODES
-from evade.learners.common import Schedule
+from evade.learners.common import LearningRateSchedule
 
 MAX_LAYER = 4096
 """Largest hidden layer a config accepts (a guard against typos such as 2566)."""
@@ -113,9 +113,9 @@ class LearnerConfig:
         return self.total_steps // self.batch_size
 
     @property
-    def schedule(self) -> Schedule:
+    def schedule(self) -> LearningRateSchedule:
         """Eq. 14's (l_B, k) as the learners take them."""
-        return Schedule(jnp.float32(self.lr0), jnp.float32(self.k))
+        return LearningRateSchedule(jnp.float32(self.lr0), jnp.float32(self.k))
 
     def to_dict(self, schedule: bool = False) -> dict:
         """The fields as JSON data (tuples as lists); without the schedule unless asked (module docstring)."""

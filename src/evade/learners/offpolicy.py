@@ -25,7 +25,7 @@ import optax
 
 from evade.environment.env import EnvParams, EnvState, EscapeEnv
 from evade.learners import replay
-from evade.learners.common import Schedule, learning_rate, training_params
+from evade.learners.common import LearningRateSchedule, learning_rate, training_params
 from evade.learners.config import LearnerConfig
 from evade.learners.networks import Critic
 
@@ -153,7 +153,7 @@ class OffPolicy:
     def __eq__(self, other):
         return type(other) is type(self) and (other.config, other.env) == (self.config, self.env)
 
-    def init(self, key, env_params: EnvParams, schedule: Schedule) -> TrainState:
+    def init(self, key, env_params: EnvParams, schedule: LearningRateSchedule) -> TrainState:
         """A fresh state: networks, Adam moments, an empty buffer, the environments reset. (`schedule`
         is taken for the signature PPO's `init` has; eq. 14 is applied in `train_chunk`.)"""
         del schedule
@@ -180,7 +180,7 @@ class OffPolicy:
         (params, opt_state), losses = jax.lax.scan(one, (params, opt_state), jax.random.split(key, c.gradient_steps))
         return params, opt_state, jax.tree_util.tree_map(jnp.mean, losses)
 
-    def vector_step(self, ts: TrainState, env_params: EnvParams, schedule: Schedule):
+    def vector_step(self, ts: TrainState, env_params: EnvParams, schedule: LearningRateSchedule):
         """One step of every environment into the buffer, then `gradient_steps` gradient steps (once
         `learning_starts` environment steps are in). `env_params` must already carry the training
         reward (`training_params`)."""
@@ -215,7 +215,7 @@ class OffPolicy:
                    "escaped": info["escaped"]}
         return ts, outcome, losses
 
-    def train_chunk(self, ts: TrainState, env_params: EnvParams, schedule: Schedule, n_updates: int):
+    def train_chunk(self, ts: TrainState, env_params: EnvParams, schedule: LearningRateSchedule, n_updates: int):
         """n_updates updates of rollout_steps vector steps each. Returns the new state and, per update,
         the done flags and episode outcomes (rollout_steps, num_envs) and the mean losses, the same
         metrics PPO's train_chunk gives."""

@@ -2,7 +2,7 @@
 vmapped, they train many seeds and learning-rate schedules in one compiled call.
 
 The learning rate follows the paper's eq. 14, l_C = l_B ((S_T - S_E) / S_T)^k, with S_E counted in
-environment steps; l_B and k are data (`Schedule`), so configurations that share an architecture
+environment steps; l_B and k are data (`LearningRateSchedule`), so configurations that share an architecture
 batch together. The inner steps (rollout, advantages, loss, update) are top-level functions.
 """
 
@@ -16,11 +16,11 @@ import jax.numpy as jnp
 import optax
 
 from evade.environment.env import EnvParams, EnvState, EscapeEnv
-from evade.learners.common import Schedule, learning_rate, training_params
+from evade.learners.common import LearningRateSchedule, learning_rate, training_params
 from evade.learners.config import LearnerConfig
 from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob
 
-__all__ = ["PPO", "PPOConfig", "Schedule", "learning_rate", "ObsNorm", "TrainState", "Transition"]
+__all__ = ["PPO", "PPOConfig", "LearningRateSchedule", "learning_rate", "ObsNorm", "TrainState", "Transition"]
 
 
 @dataclass(frozen=True)
@@ -157,7 +157,7 @@ class PPO:
     def __eq__(self, other):
         return isinstance(other, PPO) and (other.config, other.env) == (self.config, self.env)
 
-    def optimizer(self, schedule: Schedule):
+    def optimizer(self, schedule: LearningRateSchedule):
         c = self.config
         grads_per_update = c.epochs * c.minibatches
 
@@ -172,7 +172,7 @@ class PPO:
         DDPG (evade.learners.common)."""
         return training_params(env_params, self.config)
 
-    def init(self, key, env_params: EnvParams, schedule: Schedule) -> TrainState:
+    def init(self, key, env_params: EnvParams, schedule: LearningRateSchedule) -> TrainState:
         c = self.config
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         dummy = jnp.zeros((self.env.obs_size,), jnp.float32)
@@ -256,7 +256,7 @@ class PPO:
             total = total + c.bound_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(mean) - 1.0) ** 2, axis=-1))
         return total, (policy_loss, value_loss, entropy)
 
-    def update(self, ts: TrainState, traj: Transition, schedule: Schedule):
+    def update(self, ts: TrainState, traj: Transition, schedule: LearningRateSchedule):
         """Epochs of minibatch gradient steps on one rollout."""
         c = self.config
         _, _, last_value = self.policy(ts.params, ts.obs_norm, ts.obs)
@@ -285,7 +285,7 @@ class PPO:
         ts = ts._replace(params=params, opt_state=opt_state, key=key, obs_norm=norm, update=ts.update + 1)
         return ts, jax.tree_util.tree_map(lambda x: x.mean(), losses)
 
-    def train_chunk(self, ts: TrainState, env_params: EnvParams, schedule: Schedule, n_updates: int):
+    def train_chunk(self, ts: TrainState, env_params: EnvParams, schedule: LearningRateSchedule, n_updates: int):
         """n_updates rollouts and updates. Returns the new state and, per update, the rollout's
         done flags and episode outcomes (for per-episode metrics) and the mean losses."""
 

@@ -24,7 +24,7 @@ from evade.environment.env import EscapeEnv
 from evade.environment.randomize import Domain
 from evade.files import atomic_write
 from evade.learners import checkpoint as ckpt
-from evade.learners.common import Schedule
+from evade.learners.common import LearningRateSchedule
 from evade.learners.ddpg import DDPG, DDPGConfig
 from evade.learners.ppo import PPO, PPOConfig
 from evade.learners.sac import SAC, SACConfig
@@ -101,7 +101,7 @@ def load_agent(path: str | Path, scenario: Scenario | None = None) -> Agent:
     env = EscapeEnv(domain=domain)  # the training environment: its state is in the checkpoint
     learner_cls = LEARNERS[algo][0]
     learner = learner_cls(config, env)
-    schedule = Schedule(jnp.float32(run["lr0"]), jnp.float32(run["k"]))
+    schedule = LearningRateSchedule(jnp.float32(run["lr0"]), jnp.float32(run["k"]))
     template = jax.jit(learner.init)(jax.random.PRNGKey(run["seed"]), env.default_params(trained), schedule)
     ts, meta = ckpt.restore(path, template)
     if domain is not None:  # the agent flies the scenario's engagement unless asked otherwise
