@@ -1,9 +1,13 @@
 """`evade reproduce`: the smoke preset in a fresh folder writes every expected file; killed mid-PPO
-(kill -9) and rerun, it resumes and ends with the same outputs; budgets and stages are checked."""
+(kill -9) and rerun, it resumes and ends with the same outputs; budgets and stages are checked.
+
+The smoke run is the session's one (tests/conftest.py); the rerun and the kill work on copies of its
+folder, the kill on one without the PPO sweep, so that the sweep is what the killed run starts with."""
 
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -18,7 +22,7 @@ from evade.cli import main
 from evade.experiments.reproduce import PRESETS, STAGES, ReproduceError, budgets
 from evade.learners import checkpoint as ckpt
 
-SMOKE = ["reproduce", "--preset", "smoke"]
+from conftest import SMOKE  # the session's one smoke run (fixtures smoke, smoke_copy) is in conftest.py
 
 
 def expected_files(b: dict) -> list[str]:
@@ -38,14 +42,6 @@ def expected_files(b: dict) -> list[str]:
                                            "grid_ppo_randomised/heatmap.png")]
     files += [f"stages/{s}.json" for s in STAGES[:-1]]
     return files
-
-
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    out = tmp_path_factory.mktemp("fresh") / "results"
-    t0 = time.perf_counter()
-    assert main(SMOKE + ["--out", str(out)]) == 0
-    return out, time.perf_counter() - t0
 
 
 def test_smoke_preset_writes_every_expected_file(smoke):
@@ -93,8 +89,8 @@ def test_smoke_preset_writes_every_expected_file(smoke):
             assert rec["status"].startswith("not run") and "headline" not in rec
 
 
-def test_rerun_skips_finished_stages_and_force_reruns_one(smoke, capsys):
-    out, _ = smoke
+def test_rerun_skips_finished_stages_and_force_reruns_one(smoke_copy, capsys):
+    out = smoke_copy
     stamp = (out / "stages" / "ppo_sweep.json").stat().st_mtime_ns
     assert main(SMOKE + ["--out", str(out)]) == 0
     err = capsys.readouterr().err
@@ -105,9 +101,14 @@ def test_rerun_skips_finished_stages_and_force_reruns_one(smoke, capsys):
     assert "baseline: start" in err and "ppo_sweep: finished earlier" in err
 
 
-def test_killed_mid_ppo_resumes_and_finishes(smoke, tmp_path):
+def test_killed_mid_ppo_resumes_and_finishes(smoke, smoke_copy):
     fresh, _ = smoke
-    out = tmp_path / "results"
+    # The folder as the smoke run left it, less the PPO sweep and the report: the stages around the
+    # sweep are the fresh run's, and the run below starts at the sweep, is killed in it, and resumes.
+    out = smoke_copy
+    shutil.rmtree(out / "ppo_sweep")
+    for rel in ("stages/ppo_sweep.json", "REPORT.md", "report.html", "summary.json"):
+        (out / rel).unlink()
     proc = subprocess.Popen([sys.executable, "-m", "evade.cli"] + SMOKE + ["--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     group = out / "ppo_sweep" / "groups" / "64x64" / ckpt.FILENAME

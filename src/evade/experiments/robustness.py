@@ -240,15 +240,21 @@ def robustness(agent: Agent | str | Path, out_dir: Path | None, samples: int = D
     batch = sample(env, params, samples, seed)
     if log:
         log(f"flying {samples} engagements (seed {seed}) with {agent.path}")
+    return _fly_and_write(agent, env, params, batch, out_dir, "robustness",
+                          f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
+
+
+def _fly_and_write(agent: Agent, env: EscapeEnv, params: EnvParams, batch: Engagements, out_dir: Path | None,
+                   stem: str, title: str) -> dict:
+    """Fly the batch; write <stem>.csv (a row per engagement) and <stem>_summary.{csv,md} into out_dir
+    (None: write nothing)."""
     outcomes = fly(agent, env, params, batch)
     columns = {**drawn(params, batch), **outcomes}
     summary = summarize(outcomes)
     paths = []
     if out_dir is not None:
-        out_dir = Path(out_dir)
-        paths.append(write_rows(out_dir / "robustness.csv", columns))
-        paths += _write_summary(out_dir / "robustness_summary", summary,
-                                f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
+        paths.append(write_rows(Path(out_dir) / f"{stem}.csv", columns))
+        paths += _write_summary(Path(out_dir) / f"{stem}_summary", summary, title)
     return {"summary": summary, "rows": columns, "outcomes": outcomes, "paths": paths}
 
 
@@ -262,15 +268,11 @@ def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tupl
     batch = grid(env, params, agent.scenario, shape)
     if log:
         log(f"flying the {shape[0]}x{shape[1]} range x aspect grid with {agent.path}")
-    outcomes = fly(agent, env, params, batch)
-    columns = {**drawn(params, batch), **outcomes}
-    summary = summarize(outcomes)
-    paths = []
+    result = _fly_and_write(agent, env, params, batch, out_dir, "robustness_grid",
+                            f"Robustness grid of {agent.path}: {shape[0]} ranges x {shape[1]} aspects")
+    outcomes, paths = result["outcomes"], result["paths"]
     if out_dir is not None:
         out_dir = Path(out_dir)
-        paths.append(write_rows(out_dir / "robustness_grid.csv", columns))
-        paths += _write_summary(out_dir / "robustness_grid_summary", summary,
-                                f"Robustness grid of {agent.path}: {shape[0]} ranges x {shape[1]} aspects")
         distance = outcomes["evasion_distance_m"].reshape(shape)
         crashed = outcomes["crashed"].reshape(shape)
         from evade.experiments.figures import plot_heatmap
@@ -278,8 +280,7 @@ def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tupl
         paths.append(plot_heatmap(out_dir / "heatmap.png", ranges_m, aspects_deg, distance, crashed,
                                   agent.scenario.config.simulation.capture_radius_m,
                                   f"evasion distance, {agent.path.parent.name} (other factors nominal)"))
-    return {"summary": summary, "rows": columns, "outcomes": outcomes, "paths": paths,
-            "ranges_m": ranges_m, "aspects_deg": aspects_deg}
+    return {**result, "ranges_m": ranges_m, "aspects_deg": aspects_deg}
 
 
 COMPARE_KEYS = ("label", "agent", "trained_over", "nominal_escaped", "nominal_evasion_distance_m",

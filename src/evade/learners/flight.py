@@ -42,18 +42,25 @@ def member_policy(learner, params, norm) -> Policy:
     return lambda obs: jax.vmap(learner.act)(params, norm, obs)
 
 
+def single_policy(learner, params, norm) -> Policy:
+    """One agent's deterministic policy for one engagement (no batch axis: `fly(..., batched=False)`)."""
+    return lambda obs: learner.act(params, norm, obs)
+
+
 def _hold(done, old, new):
-    """`old` where the engagement had already ended before this step, else `new` (leading axis B)."""
-    return jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), old, new)
+    """`old` where the engagement had already ended before this step, else `new` (leading axis B, or
+    none)."""
+    return jnp.where(done.reshape(done.shape + (1,) * (old.ndim - done.ndim)), old, new)
 
 
-def _advance(env, env_params, policy: Policy, keys):
-    """One step of every engagement of the batch; finished ones stay as they were."""
-    step = jax.vmap(env.step, in_axes=(0, 0, 0, None, None))
+def _advance(env, env_params, policy: Policy, keys, batched: bool):
+    """One step of every engagement of the batch (or of the one engagement); finished ones stay as
+    they were."""
+    step = jax.vmap(env.step, in_axes=(0, 0, 0, None, None)) if batched else env.step
+    fold = jax.vmap(jax.random.fold_in, in_axes=(0, None)) if batched else jax.random.fold_in
 
     def advance(obs, state, last: Outcome, t):
-        step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, t)
-        obs2, state2, _, _, _, info = step(step_keys, state, policy(obs), env_params, False)
+        obs2, state2, _, _, _, info = step(fold(keys, t), state, policy(obs), env_params, False)
         done = state.done
         state2 = jax.tree_util.tree_map(lambda a, b: _hold(done, a, b), state, state2)
         outcome = Outcome(*(_hold(done, a, info[k]) for k, a in zip(Outcome._fields, last)))
@@ -62,18 +69,20 @@ def _advance(env, env_params, policy: Policy, keys):
     return advance
 
 
-def _no_outcome(env, env_params, obs, state) -> Outcome:
+def _no_outcome(env, env_params, state, batched: bool) -> Outcome:
     """A placeholder outcome (zeros of the step's outcome shapes) before the first step: every
     engagement takes at least one."""
-    one = jax.tree_util.tree_map(lambda x: x[0], state)
+    one = jax.tree_util.tree_map(lambda x: x[0], state) if batched else state
     info = jax.eval_shape(lambda: env.step(jax.random.PRNGKey(0), one, jnp.zeros(2), env_params, False)[5])
-    return Outcome(*(jnp.zeros((obs.shape[0],) + info[k].shape, info[k].dtype) for k in Outcome._fields))
+    lead = (state.done.shape[0],) if batched else ()
+    return Outcome(*(jnp.zeros(lead + info[k].shape, info[k].dtype) for k in Outcome._fields))
 
 
-def fly(env, env_params, policy: Policy, obs, state, keys, max_steps: int) -> Outcome:
-    """Fly a batch of engagements (leading axis B on obs, state and keys) to their ends: the outcome
-    of each (the `evade simulate --json` quantities). Not jitted: call it inside a jitted function."""
-    advance = _advance(env, env_params, policy, keys)
+def fly(env, env_params, policy: Policy, obs, state, keys, max_steps, batched: bool = True) -> Outcome:
+    """Fly a batch of engagements (leading axis B on obs, state and keys; or one engagement, without
+    `batched`) to their ends: the outcome of each (the `evade simulate --json` quantities). Not
+    jitted: call it inside a jitted function."""
+    advance = _advance(env, env_params, policy, keys, batched)
 
     def body(carry):
         obs, state, last, t = carry
@@ -82,20 +91,20 @@ def fly(env, env_params, policy: Policy, obs, state, keys, max_steps: int) -> Ou
     def live(carry):
         return jnp.any(~carry[1].done) & (carry[3] < max_steps)
 
-    carry = (obs, state, _no_outcome(env, env_params, obs, state), jnp.zeros((), jnp.int32))
+    carry = (obs, state, _no_outcome(env, env_params, state, batched), jnp.zeros((), jnp.int32))
     return jax.lax.while_loop(live, body, carry)[2]
 
 
-def record(env, env_params, policy: Policy, obs, state, keys, n_steps: int):
+def record(env, env_params, policy: Policy, obs, state, keys, n_steps: int, batched: bool = True):
     """`fly` for exactly n_steps steps, keeping the engagement state after every step:
-    (outcome, states with leading axes (n_steps, B)). Not jitted."""
-    advance = _advance(env, env_params, policy, keys)
+    (outcome, states with a leading step axis). Not jitted."""
+    advance = _advance(env, env_params, policy, keys, batched)
 
     def body(carry, t):
         obs, state, last = advance(*carry, t)
         return (obs, state, last), state.engagement
 
-    carry = (obs, state, _no_outcome(env, env_params, obs, state))
+    carry = (obs, state, _no_outcome(env, env_params, state, batched))
     (_, _, outcome), states = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
     return outcome, states
 
@@ -118,16 +127,23 @@ def fly_members(learner, env_params, params, norm, max_steps: int) -> Outcome:
 
 
 @partial(jax.jit, static_argnums=(0, 4))
+def fly_agent_outcome(learner, env_params, params, norm, max_steps: int) -> Outcome:
+    """One agent through the scenario's engagement, its outcome (no batch axis)."""
+    key = jax.random.PRNGKey(0)
+    obs, state = learner.env.reset(key, env_params)
+    return fly(learner.env, env_params, single_policy(learner, params, norm), obs, state, key, max_steps,
+               batched=False)
+
+
+@partial(jax.jit, static_argnums=(0, 4))
 def record_agent(learner, env_params, params, norm, n_steps: int):
     """One agent through the scenario's engagement, recorded: (initial engagement state, states of the
-    n_steps steps, outcome), without a batch axis. Flown as a batch of one member, so that its
-    forward passes are the matrix-vector products of `fly_members` and the two agree to the bit."""
-    obs, state, keys = starts(learner.env, env_params, 1)
-    params, norm = jax.tree_util.tree_map(lambda x: x[None], (params, norm))
-    outcome, states = record(learner.env, env_params, member_policy(learner, params, norm), obs, state, keys,
-                             n_steps)
-    first = jax.tree_util.tree_map(lambda x: x[0], state.engagement)
-    return first, jax.tree_util.tree_map(lambda x: x[:, 0], states), jax.tree_util.tree_map(lambda x: x[0], outcome)
+    n_steps steps, outcome), without a batch axis."""
+    key = jax.random.PRNGKey(0)
+    obs, state = learner.env.reset(key, env_params)
+    outcome, states = record(learner.env, env_params, single_policy(learner, params, norm), obs, state, key,
+                             n_steps, batched=False)
+    return state.engagement, states, outcome
 
 
 @partial(jax.jit, static_argnums=(0, 1))
@@ -159,8 +175,9 @@ def evaluate_batch(learner, scenario: Scenario, params, norm, env_params=None) -
 def evaluate_params(learner, scenario: Scenario, params, norm, env_params=None) -> dict:
     """The deterministic policy's outcome (the `evade simulate --json` keys) from trained parameters
     (`env_params`: the scenario's, passed to save recomputing them)."""
-    batched = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], (params, norm))
-    return evaluate_batch(learner, scenario, *batched, env_params)[0]
+    env_params = learner.env.default_params(scenario) if env_params is None else env_params
+    o = fly_agent_outcome(learner, env_params, params, norm, scenario.config.max_steps)
+    return outcome_dict(Outcome(*(np.asarray(x) for x in jax.device_get(o))))
 
 
 def fly_agent(agent) -> Trajectory:
