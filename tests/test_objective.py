@@ -159,3 +159,28 @@ def test_the_optimisers_constraint_follows_the_capture_radius(scenarios, optimum
         g_d = float(optimize.constraints(problem, jax.tree_util.tree_map(lambda x: x[0], f))[0])
         assert g_d == pytest.approx(r + config.margin_m - float(f.evasion_distance_m[0]), abs=1e-12)
         assert (g_d > 19.0) is (r == 50.0)  # 50 m wants ~20 m more than the 30.00 m flight has
+
+
+def test_robustness_follows_the_capture_radius(scenarios, tmp_path, capsys):
+    """Over the zero-width domain every engagement is the nominal one: the 30.33 m agent escapes all of
+    them at R_c = 30 and none at 50; `evade robustness --scenario` judges by the file's radius."""
+    from evade.environment.randomize import Domain
+    from evade.experiments import robustness as rb
+
+    for r, sc in scenarios.items():
+        result = rb.robustness(load_agent(AGENT, sc), None, 4, seed=1, domain=Domain.nominal(sc))
+        assert result["summary"]["escapes"] == (4 if r == 30.0 else 0)
+    import csv
+
+    for r in (30.0, 50.0):
+        toml = tmp_path / f"r{r:g}.toml"
+        toml.write_text(f"[simulation]\ncapture_radius_m = {r}\n")
+        assert main(["robustness", "--agent", str(AGENT), "--scenario", str(toml), "--samples", "16",
+                     "--out", str(tmp_path / f"rob{r:g}"), "--json"]) == 0
+        json.loads(capsys.readouterr().out)
+        with open(tmp_path / f"rob{r:g}" / "robustness.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == 16
+        for row in rows:  # every engagement's verdict is the file's radius's
+            expect = float(row["evasion_distance_m"]) > r and row["crashed"] != "True"
+            assert (row["escaped"] == "True") is expect, row

@@ -131,6 +131,13 @@ def test_killed_mid_ppo_resumes_and_finishes(smoke, smoke_copy):
     assert meta_a["update"] == meta_b["update"]
     assert (out / "ppo_sweep/runs/c01-s0/best.msgpack").read_bytes() == (fresh / "ppo_sweep/runs/c01-s0/best.msgpack").read_bytes()
     assert (out / "ppo_sweep/table5.csv").read_text() == (fresh / "ppo_sweep/table5.csv").read_text()
+    # So are its records and the sweep's choice of best agent, which with that member is all the
+    # stages after the sweep read of it: the copied stages are what rerunning them would give.
+    for rel in ("runs/c01-s0/evaluations.csv", "runs/c01-s0/episodes.csv"):
+        assert (out / "ppo_sweep" / rel).read_text() == (fresh / "ppo_sweep" / rel).read_text()
+    best_a, best_b = ({k: v for k, v in (json.loads((d / "ppo_sweep/best.json").read_text())["best"] or {}).items()
+                       if k != "run"} for d in (out, fresh))  # "run": the member's folder, under each root
+    assert best_a == best_b
 
 
 def test_budgets_are_checked(tmp_path, capsys):
