@@ -72,7 +72,7 @@ def _check_run(run_dir: Path, algo: str) -> dict:
 
 def describe_run(run_dir: Path, algo: str) -> dict:
     """A finished run's result: best and final evaluation, episodes, wall time and budget."""
-    from evade.engagement.outcome import rank as outcome_rank
+    from evade.engagement import outcome as objective
     from evade.learners.flight import fly_agent
     from evade.learners.registry import load_agent
     from evade.experiments.training import read_evaluations
@@ -84,7 +84,7 @@ def describe_run(run_dir: Path, algo: str) -> dict:
     if not evals:  # trained without evaluation (e.g. a sweep member): its final agent, once
         o = fly_agent(load_agent(run_dir)).outcome
         evals = [{"update": meta.get("update"), "env_steps": meta.get("env_steps"), **o}]
-    best = max(evals, key=outcome_rank)
+    best = objective.best(evals)
     episodes = run_dir / "episodes.csv"
     n_episodes = max(sum(1 for _ in open(episodes)) - 1, 0) if episodes.exists() else 0
     wall = meta.get("wall_s")
