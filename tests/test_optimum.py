@@ -1,10 +1,10 @@
-"""The optimal open-loop escape and the classical baselines (issue 8, parts 1 and 2).
+"""The optimal open-loop escape and the classical manoeuvres (issue 8, parts 1 and 2).
 
 The optimiser runs here in a reduced configuration (REDUCED: 6 starts, two control-grid levels, 60
 Adam iterations and 3 polish rounds, against the CLI's 32 starts, four levels, 320 iterations and 20
 rounds), so that the file stays within minutes; what it asserts holds for any configuration: the
 answer is a flown, feasible command history that the plain simulator reproduces, it respects the
-rate limits and ranges exactly, and it is at least as good as every classical baseline."""
+rate limits and ranges exactly, and it is at least as good as every classical manoeuvre."""
 
 import dataclasses
 import json
@@ -39,7 +39,7 @@ def optima(scenario):
 
 
 @pytest.fixture(scope="module")
-def baselines(scenario):
+def classical(scenario):
     return manoeuvres.classical_manoeuvres(scenario)
 
 
@@ -114,24 +114,24 @@ def test_cli_simulate_replays_the_optimum(tmp_path, capsys, optima):
     assert json.loads(capsys.readouterr().out) == o.outcome
 
 
-def test_optimum_is_at_least_every_baseline(optima, baselines):
-    names = [b.name for b in baselines]
+def test_optimum_is_at_least_every_manoeuvre(optima, classical):
+    names = [b.name for b in classical]
     assert names == ["no_manoeuvre", "latest_pull_up", "best_ramp", "break_turn", "vertical_weave"]
-    by = {b.name: b.outcome for b in baselines}
+    by = {b.name: b.outcome for b in classical}
     assert not by["no_manoeuvre"]["escaped"] and by["no_manoeuvre"]["evasion_distance_m"] < 1.0
     assert by["latest_pull_up"]["escaped"] and by["best_ramp"]["escaped"]
     # The ramp family contains the full pull-up at every start time.
     assert by["best_ramp"]["residual_velocity_mps"] >= by["latest_pull_up"]["residual_velocity_mps"]
     for o in optima.values():
         assert optimum.bound_violations(o.outcome, by) == []
-        for b in baselines:
+        for b in classical:
             if b.outcome["escaped"]:
                 assert o.outcome["residual_velocity_mps"] >= b.outcome["residual_velocity_mps"]
 
 
-def test_latest_pull_up_is_the_latest(scenario, baselines):
+def test_latest_pull_up_is_the_latest(scenario, classical):
     """One step later than the reported start, the full pull-up no longer escapes."""
-    b = {x.name: x for x in baselines}["latest_pull_up"]
+    b = {x.name: x for x in classical}["latest_pull_up"]
     t0 = b.schedule.t_s[0]
     later = Schedule((round(t0 + scenario.config.simulation.dt_s, 9),), b.schedule.alpha_deg, b.schedule.heel_deg)
     assert b.outcome["escaped"] and not sim.fly(scenario, later).outcome["escaped"]
@@ -146,7 +146,7 @@ def test_two_seeds_agree(optima):
     assert abs(v[0] - v[1]) <= 0.05, v
 
 
-def test_gap_table_and_the_bound(tmp_path, optima, baselines):
+def test_gap_table_and_the_bound(tmp_path, optima, classical):
     o = optima[SEEDS[0]].outcome
     agents = {"slow": dict(o, residual_velocity_mps=o["residual_velocity_mps"] - 6.5),
               "captured": dict(o, escaped=False, evasion_distance_m=3.0)}
@@ -156,8 +156,8 @@ def test_gap_table_and_the_bound(tmp_path, optima, baselines):
     assert gap_mps == pytest.approx(6.5) and gap_pct == pytest.approx(650.0 / o["residual_velocity_mps"])
     with pytest.raises(optimum.OptimumError, match="beat the optimum"):
         optimum.write_gap_table(tmp_path, o, {"too good": dict(o, residual_velocity_mps=o["residual_velocity_mps"] + 1)})
-    md = optimum.write_manoeuvre_table(tmp_path, baselines, o).read_text()
-    assert all(f"| {b.name} |" in md for b in baselines) and "| optimum |" in md
+    md = optimum.write_manoeuvre_table(tmp_path, classical, o).read_text()
+    assert all(f"| {b.name} |" in md for b in classical) and "| optimum |" in md
 
 
 def test_cli_optimize(tmp_path, capsys, optima):

@@ -32,10 +32,10 @@ def expected_files(b: dict) -> list[str]:
     files += [f"ppo_sweep/{f}" for f in ("table5.csv", "table5.md", "members.csv", "best.json", "training_curves.png")]
     files += [f"ppo_sweep/runs/c{i:02d}-s{s}/{f}" for i in b["ppo"]["configs"] for s in range(b["ppo"]["seeds"])
               for f in ("run.json", "checkpoint.msgpack", "episodes.csv", "evaluations.csv", "best.msgpack")]
-    files += [f"baselines/{f}" for f in ("comparison.csv", "comparison.md", "fig9.png")]
+    files += [f"comparison/{f}" for f in ("comparison.csv", "comparison.md", "fig9.png")]
     files += [f"es/{f}" for f in ("record.csv", "record.md", "evolution.png", "commands.png", "refine.json",
                                    "checkpoint.msgpack")]
-    files += [f"optimum/{f}" for f in ("optimum.csv", "optimum.md", "baselines.csv", "baselines.md",
+    files += [f"optimum/{f}" for f in ("optimum.csv", "optimum.md", "manoeuvres.csv", "manoeuvres.md",
                                         "schedules/optimum.json", "figures/optimum_distance.png")]
     files += [f"robustness/{f}" for f in ("robustness_compare.csv", "robustness_compare.md",
                                            "randomized/checkpoint.msgpack", "randomized/randomization.json",
@@ -54,7 +54,7 @@ def test_smoke_preset_writes_every_expected_file(smoke):
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["stages"]) == list(STAGES)
     assert summary["stages"]["ppo_sweep"]["status"] == "done"
-    o = summary["stages"]["baseline"]["headline"]["outcomes"]
+    o = summary["stages"]["reference"]["headline"]["outcomes"]
     assert o["no_manoeuvre"]["evasion_distance_m"] < 1.0 and o["pull_up"]["escaped"] is True
     with open(out / "initial_state.csv") as f:  # Table 4: every quantity equals the paper's to 1e-6
         for row in csv.DictReader(f):
@@ -64,13 +64,13 @@ def test_smoke_preset_writes_every_expected_file(smoke):
     assert "| 1 | 8-64-64-2 | relu | 2 | 0.001 |" in report and "0.8194 | 67.2922 | no |" in report  # paper beside ours
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == len([ln for ln in report.splitlines() if ln.startswith("![")])
-    # Beyond the paper: the classical baselines are in the report; the smoke preset's optimiser budget
+    # Beyond the paper: the classical manoeuvres are in the report; the smoke preset's optimiser budget
     # is too small to beat them, which the report says instead of drawing gaps to a false optimum.
-    assert "Classical evasion baselines" in report and "latest_pull_up" in report
+    assert "Classical evasion manoeuvres" in report and "latest_pull_up" in report
     opt = summary["stages"]["optimum"]["headline"]
-    with open(out / "optimum" / "baselines.csv") as f:
-        best_baseline = max(float(r["residual_velocity_mps"]) for r in csv.DictReader(f) if r["escaped"] == "True")
-    if best_baseline > opt["optimum"]["residual_velocity_mps"]:
+    with open(out / "optimum" / "manoeuvres.csv") as f:
+        best_manoeuvre = max(float(r["residual_velocity_mps"]) for r in csv.DictReader(f) if r["escaped"] == "True")
+    if best_manoeuvre > opt["optimum"]["residual_velocity_mps"]:
         assert "too small" in opt["note"] and opt["note"] in report
         assert not (out / "optimum" / "gap_to_optimum.md").exists()
     else:
@@ -96,9 +96,9 @@ def test_rerun_skips_finished_stages_and_force_reruns_one(smoke_copy, capsys):
     err = capsys.readouterr().err
     assert "ppo_sweep: finished earlier" in err and "calibration: finished earlier" in err
     assert (out / "stages" / "ppo_sweep.json").stat().st_mtime_ns == stamp
-    assert main(SMOKE + ["--out", str(out), "--force", "baseline"]) == 0
+    assert main(SMOKE + ["--out", str(out), "--force", "reference"]) == 0
     err = capsys.readouterr().err
-    assert "baseline: start" in err and "ppo_sweep: finished earlier" in err
+    assert "reference: start" in err and "ppo_sweep: finished earlier" in err
 
 
 def test_killed_mid_ppo_resumes_and_finishes(smoke, smoke_copy):

@@ -147,7 +147,7 @@ class Reproduce(Scenario, Out):
     preset: str = "quick"
     """smoke (<= 3 min), quick (<= 20 min) or paper (evade.experiments.reproduce.PRESETS)."""
     budgets: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
-    """Budget overrides: [ppo], [baselines], [es], [optimum], [robustness] tables."""
+    """Budget overrides: [ppo], [comparison], [es], [optimum], [robustness] tables."""
     budget: list[str] = field(default_factory=list, metadata={"metavar": "KEY=VALUE"})
     """One budget override, e.g. ppo.steps=200000 or ppo.configs=[1,7] (repeatable)."""
     force: list[str] = field(default_factory=list, metadata={"metavar": "STAGE"})
@@ -162,7 +162,7 @@ class Optimize(Scenario, Json):
     schedule_out: str | None = field(default=None, metadata={"metavar": "FILE.json"})
     """Write the optimum's per-step command schedule."""
     out: str | None = field(default=None, metadata={"metavar": "DIR"})
-    """Also write the tables (optimum, classical baselines), schedules and figures there."""
+    """Also write the tables (optimum, classical manoeuvres), schedules and figures there."""
 
 
 @dataclass(kw_only=True)

@@ -5,7 +5,7 @@
   reported.
 - The classical manoeuvres it is set beside (hand-designed schedules: the break turn, the weave, ...)
   live in `evade.experiments.manoeuvres` (`classical_manoeuvres`).
-- Tables: `write_manoeuvre_table` (the classical manoeuvres and the optimum, `baselines.{csv,md}`)
+- Tables: `write_manoeuvre_table` (the classical manoeuvres and the optimum, `manoeuvres.{csv,md}`)
   and `write_gap_table` (each learned agent's gap to the optimum, in m/s and %).
 """
 
@@ -118,7 +118,7 @@ def bound_violations(optimum: dict, outcomes: dict[str, dict], tol_mps: float = 
 
 
 def write_manoeuvre_table(out_dir: Path, manoeuvres: list[Manoeuvre], optimum: dict | None) -> Path:
-    """baselines.{csv,md} (and each schedule under schedules/): every classical manoeuvre's outcome and,
+    """manoeuvres.{csv,md} (and each schedule under schedules/): every classical manoeuvre's outcome and,
     with the optimum, its gap to it. Returns the .md path."""
     out_dir = Path(out_dir)
     rows = []
@@ -133,8 +133,8 @@ def write_manoeuvre_table(out_dir: Path, manoeuvres: list[Manoeuvre], optimum: d
                     + tuple(optimum[k] for k in OUTCOME_COLUMNS) + (0.0, 0.0))
     header = ("manoeuvre", "description", "parameters", "engagements searched") + OUTCOME_COLUMNS + (
         "gap to optimum (m/s)", "gap to optimum (%)")
-    return tables.write_table(out_dir / "baselines", header, rows,
-                              "Classical evasion baselines against the PN pursuer (plain simulator; gap: escapes only)")[1]
+    return tables.write_table(out_dir / "manoeuvres", header, rows,
+                              "Classical evasion manoeuvres against the PN pursuer (plain simulator; gap: escapes only)")[1]
 
 
 def write_gap_table(out_dir: Path, optimum: dict, agents: dict[str, dict]) -> Path:
@@ -181,11 +181,11 @@ def write_optimum(scenario: Scenario, out_dir: Path, opt: Optimum, config: Optim
 def run_optimum_stage(scenario: Scenario, out_dir: Path, config: OptimizeConfig = OptimizeConfig(),
                       log: Callable[[str], None] | None = None, optimum: Optimum | None = None,
                       strict: bool = True, warm_starts: list | None = None) -> dict:
-    """Parts 1 and 2 into out_dir: optimum.md, baselines.md (the classical manoeuvres),
+    """Parts 1 and 2 into out_dir: optimum.md, manoeuvres.md (the classical manoeuvres),
     schedules/*.json, figures/optimum_*.png (`optimum`: one already found, else `find_optimum` runs).
     A classical manoeuvre that beats the optimum means the optimiser stopped short: with `strict` that
     raises OptimumError; without (a reduced budget), the manoeuvre table is written without gaps and
-    the names are returned under "beaten". Returns {"optimum": outcome, "baselines": {name: outcome}
+    the names are returned under "beaten". Returns {"optimum": outcome, "manoeuvres": {name: outcome}
     (the classical manoeuvres; the key kept for the stage records), "beaten": [names], "paths": [the
     .md and .png files, relative to out_dir]}, JSON-ready."""
     out_dir = Path(out_dir)
@@ -196,7 +196,7 @@ def run_optimum_stage(scenario: Scenario, out_dir: Path, config: OptimizeConfig 
     if beaten and strict:
         raise OptimumError(f"classical manoeuvre(s) {', '.join(beaten)} beat the optimum: rerun with more starts")
     paths.insert(1, write_manoeuvre_table(out_dir, manoeuvres, None if beaten else opt.outcome))
-    return {"optimum": opt.outcome, "baselines": {b.name: b.outcome for b in manoeuvres}, "beaten": beaten,
+    return {"optimum": opt.outcome, "manoeuvres": {b.name: b.outcome for b in manoeuvres}, "beaten": beaten,
             "paths": [str(Path(p).relative_to(out_dir)) for p in paths]}
 
 

@@ -1,9 +1,9 @@
 """`evade reproduce`: the paper end to end, stage by stage, under one output folder, and the report.
 
-Stages, in order: the scenario calibration (Table 4 analogue), the no-manoeuvre baseline (Fig. 4
-analogue), the PPO sweep (Table 5, Fig. 9), the SAC and DDPG baselines (Fig. 9), the ES refinement
-(Tables 6 and 7, Figs. 10 and 11), beyond the paper the optimal open-loop escape with the classical
-baselines and every agent's gap to it, and robustness on held-out engagements (a randomised agent
+Stages, in order: the scenario calibration (Table 4 analogue), the reference engagements (no manoeuvre
+and the full pull-up, Fig. 4 analogue), the PPO sweep (Table 5, Fig. 9), the comparison learners SAC
+and DDPG (Fig. 9), the ES refinement (Tables 6 and 7, Figs. 10 and 11), beyond the paper the optimal
+open-loop escape with the classical manoeuvres and every agent's gap to it, and robustness on held-out engagements (a randomised agent
 against the paper-style ones, heatmaps), then the report (REPORT.md, report.html).
 
 Each stage records that it finished in `stages/<stage>.json` (written last, atomically); a rerun
@@ -28,7 +28,7 @@ from typing import Callable
 from evade.engagement.scenario import Scenario
 from evade.experiments import engagements, report, tables
 
-STAGES = ("calibration", "baseline", "ppo_sweep", "sac_ddpg", "es_refinement", "optimum", "robustness", "report")
+STAGES = ("calibration", "reference", "ppo_sweep", "sac_ddpg", "es_refinement", "optimum", "robustness", "report")
 
 class ReproduceError(ValueError):
     """A bad preset, budget or stage name, or an output folder that holds another request."""
@@ -66,7 +66,7 @@ class PPOBudget(_Section):
 
 
 @dataclass(frozen=True)
-class BaselinesBudget(_Section):
+class ComparisonBudget(_Section):
     """SAC and DDPG beside PPO (`evade compare`)."""
 
     algos: tuple[str, ...]
@@ -129,7 +129,7 @@ class Budgets:
     """Every stage's budgets: one typed table per section of the TOML file."""
 
     ppo: PPOBudget
-    baselines: BaselinesBudget
+    comparison: ComparisonBudget
     es: ESBudget
     optimum: OptimumBudget
     robustness: RobustnessBudget
@@ -145,7 +145,7 @@ class Budgets:
 PRESETS: dict[str, Budgets] = {
     "smoke": Budgets(
         ppo=PPOBudget(configs=(1,), steps=16384, seeds=1, num_envs=16, rollout_steps=64, checkpoint_every=2),
-        baselines=BaselinesBudget(algos=("sac", "ddpg"), steps=4096),
+        comparison=ComparisonBudget(algos=("sac", "ddpg"), steps=4096),
         es=ESBudget(setups=(), generations=3, candidates=8, sigma=0.01),
         optimum=OptimumBudget(starts=2, block_steps=(100,), iterations=(4,), learning_rate=(0.08,), polish_rounds=0),
         robustness=RobustnessBudget(steps=16384, num_envs=16, samples=32, grid=(3, 3)),
@@ -153,7 +153,7 @@ PRESETS: dict[str, Budgets] = {
     "quick": Budgets(
         ppo=PPOBudget(configs=(1, 7, 13, 19), steps=2_000_000, seeds=2, num_envs=64, rollout_steps=64,
                       checkpoint_every=10),
-        baselines=BaselinesBudget(algos=("sac", "ddpg"), steps=200_000),
+        comparison=ComparisonBudget(algos=("sac", "ddpg"), steps=200_000),
         es=ESBudget(setups=(), generations=50, candidates=50, sigma=0.01),
         optimum=OptimumBudget(starts=4, block_steps=(100, 25), iterations=(100, 60), learning_rate=(0.08, 0.04),
                               polish_rounds=5),
@@ -162,7 +162,7 @@ PRESETS: dict[str, Budgets] = {
     "paper": Budgets(
         ppo=PPOBudget(configs=tuple(range(1, 25)), steps=3_500_000, seeds=1, num_envs=64, rollout_steps=64,
                       checkpoint_every=10),
-        baselines=BaselinesBudget(algos=("sac", "ddpg"), steps=3_500_000),
+        comparison=ComparisonBudget(algos=("sac", "ddpg"), steps=3_500_000),
         es=ESBudget(setups=tuple(range(1, 13)), generations=200, candidates=200, sigma=0.01),
         optimum=OptimumBudget(starts=32, block_steps=(100, 25, 5, 1), iterations=(120, 80, 60, 60),
                               learning_rate=(0.08, 0.04, 0.02, 0.01), polish_rounds=20),
@@ -198,7 +198,7 @@ def _check(key: str, value, tp, old, source: str):
 
 
 def load_budgets(preset: str, toml_path: str | None = None, overrides: list[str] | None = None) -> Budgets:
-    """The preset's budgets, then a TOML file's tables ([ppo], [baselines], [es], [optimum],
+    """The preset's budgets, then a TOML file's tables ([ppo], [comparison], [es], [optimum],
     [robustness]), then KEY=VALUE overrides (e.g. ppo.steps=200000, ppo.configs=[1,7]); every key
     and type is checked."""
     if preset not in PRESETS:
@@ -258,7 +258,7 @@ def _stage_calibration(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
         ("Initial state (Table 4) and calibration", ["initial_state.md", "calibration.md"])]}
 
 
-def _stage_baseline(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
+def _stage_reference(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     outcomes = engagements.run_reference_engagements(scenario, out)
     for name, o in outcomes.items():
         log(f"      {name}: evasion {o['evasion_distance_m']:.3f} m, residual {o['residual_velocity_mps']:.3f} m/s, "
@@ -288,18 +288,18 @@ def _stage_ppo_sweep(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
 
 
 def _stage_sac_ddpg(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
-    """SAC and DDPG at the baselines budget beside PPO (the sweep's best agent when there is one, else
+    """SAC and DDPG at the comparison budget beside PPO (the sweep's best agent when there is one, else
     a PPO run at the same budget), with the paper's Fig. 9."""
     from evade.experiments.compare import compare
 
     best = out / "ppo_sweep" / "best"
     runs = {"ppo": best} if (best / "checkpoint.msgpack").exists() else {}
-    algos = ["ppo"] + [a for a in b.baselines.algos if a != "ppo"]
-    result = compare(out / "baselines", scenario, algos, steps=b.baselines.steps, seed=0, runs=runs, log=log)
+    algos = ["ppo"] + [a for a in b.comparison.algos if a != "ppo"]
+    result = compare(out / "comparison", scenario, algos, steps=b.comparison.steps, seed=0, runs=runs, log=log)
     head = {r["algo"]: {k: r[k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped", "wall_s")}
             for r in result["rows"]}
-    return {"headline": head, "sections": [("PPO, SAC and DDPG (Fig. 9)", ["baselines/comparison.md",
-                                                                         "baselines/fig9.png"])]}
+    return {"headline": head, "sections": [("PPO, SAC and DDPG (Fig. 9)", ["comparison/comparison.md",
+                                                                         "comparison/fig9.png"])]}
 
 
 def _stage_es(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
@@ -337,7 +337,7 @@ def _learned_agents(out: Path) -> dict[str, Path]:
     evaluated checkpoints, and the ES-refined agent."""
     agents = {"PPO (sweep best)": out / "ppo_sweep" / "best" / "checkpoint.msgpack"}
     for algo in ("sac", "ddpg"):
-        run = out / "baselines" / "runs" / algo
+        run = out / "comparison" / "runs" / algo
         agents[algo.upper()] = run / "best.msgpack" if (run / "best.msgpack").exists() else run / "checkpoint.msgpack"
     es_dir = out / "es" / "best" if (out / "es" / "best").exists() else out / "es"
     agents["ES-enhanced PPO"] = es_dir / "checkpoint.msgpack"
@@ -345,7 +345,7 @@ def _learned_agents(out: Path) -> dict[str, Path]:
 
 
 def _stage_optimum(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
-    """Beyond the paper: the optimal open-loop escape, the classical baselines and every learned
+    """Beyond the paper: the optimal open-loop escape, the classical manoeuvres and every learned
     agent's gap to the optimum (evade optimize)."""
     from evade.learners.flight import fly_agent
     from evade.learners.registry import load_agent
@@ -369,7 +369,7 @@ def _stage_optimum(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
         log(f"      note: {head['note']}")
     elif agents:
         paths.insert(2, "optimum/" + Path(write_gap_table(out / "optimum", stage["optimum"], agents)).name)
-    return {"headline": head, "sections": [("Beyond the paper: the optimal escape, classical baselines and the gap "
+    return {"headline": head, "sections": [("Beyond the paper: the optimal escape, classical manoeuvres and the gap "
                                             "to the optimum", paths)]}
 
 
@@ -414,13 +414,13 @@ def _stage_robustness(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
                                             ["robustness/robustness_compare.md"] + figs)]}
 
 
-STAGE_DIRS = {"ppo_sweep": "ppo_sweep", "sac_ddpg": "baselines", "es_refinement": "es", "optimum": "optimum",
+STAGE_DIRS = {"ppo_sweep": "ppo_sweep", "sac_ddpg": "comparison", "es_refinement": "es", "optimum": "optimum",
               "robustness": "robustness"}
 """The folder each learning stage writes (removed by --force STAGE)."""
 
 STAGE_FUNCS: dict[str, Callable | None] = {
     "calibration": _stage_calibration,
-    "baseline": _stage_baseline,
+    "reference": _stage_reference,
     "ppo_sweep": _stage_ppo_sweep,
     "sac_ddpg": _stage_sac_ddpg,
     "es_refinement": _stage_es,
