@@ -184,3 +184,19 @@ def test_robustness_follows_the_capture_radius(scenarios, tmp_path, capsys):
         for row in rows:  # every engagement's verdict is the file's radius's
             expect = float(row["evasion_distance_m"]) > r and row["crashed"] != "True"
             assert (row["escaped"] == "True") is expect, row
+
+
+def test_refine_follows_the_capture_radius(tmp_path, capsys):
+    """`evade refine --scenario`: the start (30.33 m) is not a success at R_c = 50, so no candidate of
+    a tiny search near it is, and the refined agent records the scenario it was judged in."""
+    toml = tmp_path / "r50.toml"
+    toml.write_text("[simulation]\ncapture_radius_m = 50.0\n")
+    out = tmp_path / "es"
+    assert main(["refine", "--agent", str(AGENT), "--scenario", str(toml), "--generations", "1", "--candidates", "2",
+                 "--sigma", "0.001", "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["start"]["escaped"] is False and summary["successes"] == 0
+    assert summary["start"]["evasion_distance_m"] == pytest.approx(30.3274, abs=1e-4)
+    meta, _ = ckpt.read_meta(out / ckpt.FILENAME)
+    assert meta["run"]["scenario"]["simulation"]["capture_radius_m"] == 50.0
+    assert fly_agent(load_agent(out)).outcome["escaped"] is False

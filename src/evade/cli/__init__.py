@@ -354,14 +354,15 @@ def cmd_refine_sweep(args) -> int:
             _log(f"evade refine-sweep: Table 6's setups{'' if not only else f' {only}'} from {request.agent} -> {args.out}")
             summary = refine_sweep_paper(Path(args.out), request.agent, seed=request.seed, acceptance=request.acceptance,
                                          sigma_is_variance=request.sigma_is_variance, only=only, chunk=args.chunk,
-                                         devices=args.devices, log=_log)
+                                         devices=args.devices, log=_log, scenario=request.scenario)
         elif args.grid == "strategies":
             strategies = args.strategies.split(",") if args.strategies else None
             _log(f"evade refine-sweep: strategies at G={request.generations} x S={request.candidates}, "
                  f"sigma={request.sigma:g} from {request.agent} -> {args.out}")
             summary = refine_sweep_strategies(Path(args.out), request.agent, request.generations, request.candidates,
                                               request.sigma, seed=request.seed, sigma_is_variance=request.sigma_is_variance,
-                                              strategies=strategies, chunk=args.chunk, devices=args.devices, log=_log)
+                                              strategies=strategies, chunk=args.chunk, devices=args.devices, log=_log,
+                                              scenario=request.scenario)
         else:
             raise RefineError(f"--grid {args.grid!r}: 'paper' (Table 6's 12 setups) or 'strategies' "
                               f"(the evosax strategies beside the elitist search at one budget)")

@@ -61,6 +61,9 @@ class RefineRequest:
     """The paper's elitist search, or an evosax strategy under the same never-worse archive."""
     seed: int = 0
     """Seed of the search."""
+    scenario: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
+    """Fly (and judge) the candidates in this scenario instead of the start agent's; the refined agent
+    records it."""
 
     def __post_init__(self):
         from evade.learners.es import ACCEPTANCE_RULES, STRATEGIES
@@ -94,7 +97,22 @@ class RefineRequest:
         return self.generations * self.candidates
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["scenario"] is None:  # the request of a refinement in the start's own scenario, as before
+            del d["scenario"]
+        return d
+
+    def load_scenario(self):
+        """The scenario the candidates fly (None: the start agent's own)."""
+        if self.scenario is None:
+            return None
+        from evade.engagement.config import ConfigError, ScenarioConfig
+        from evade.engagement.scenario import CalibrationError, build_scenario
+
+        try:
+            return build_scenario(ScenarioConfig.from_toml(self.scenario))
+        except (ConfigError, CalibrationError) as err:
+            raise RefineError(str(err)) from err
 
 
 # --------------------------------------------------------------------------------------------------
@@ -208,7 +226,8 @@ def with_actor(agent, actor):
 
 def _save_refined(out: Path, agent, best_actor, summary: dict) -> Path:
     """The refined agent in the start's checkpoint format: the start's checkpoint with the actor
-    replaced and meta["refined"] added."""
+    replaced and meta["refined"] added; refined in another scenario than its start's, it records that
+    one (`evade evaluate` then flies it there)."""
     import flax.serialization
     import jax
 
@@ -218,9 +237,13 @@ def _save_refined(out: Path, agent, best_actor, summary: dict) -> Path:
     raw["params"]["actor"] = jax.tree_util.tree_map(np.asarray, flax.serialization.to_state_dict(jax.device_get(best_actor)))
     meta = dict(meta)
     meta["refined"] = dict(summary, previous=meta.get("refined"))
+    scenario = agent.scenario.config.to_dict()
+    moved = meta.get("run", {}).get("scenario") != scenario
+    if moved:
+        meta["run"] = {**meta["run"], "scenario": scenario}
     path = ckpt.save(out / ckpt.FILENAME, raw, meta)
     run_json = agent.path.parent / "run.json"
-    if run_json.exists():
+    if run_json.exists() and not moved:
         atomic_write(out / "run.json", run_json.read_text())
     else:
         atomic_write(out / "run.json", json.dumps(meta.get("run", {}), indent=1) + "\n")
@@ -241,7 +264,7 @@ def refine(out: Path, request: RefineRequest, chunk: int | None = None, devices:
     from evade.learners import es
 
     out = Path(out)
-    agent = load_agent(request.agent)
+    agent = load_agent(request.agent, request.load_scenario())
     if out.resolve() == agent.path.parent.resolve():
         raise RefineError(f"--out {out} is the start's own run directory; choose another --out")
     data = es.flight_data(agent)
@@ -425,7 +448,7 @@ def _copy_best(out: Path, results: list[dict]) -> dict:
 
 def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "sequential",
                        sigma_is_variance: bool = False, only: list[int] | None = None, chunk=None, devices=None,
-                       log: Callable[[str], None] = print, progress: bool = True) -> dict:
+                       log: Callable[[str], None] = print, progress: bool = True, scenario: str | None = None) -> dict:
     """Table 6's setups from one start (all with the same seed: common random numbers, so setups
     that differ only in sigma try the same directions). Writes table6, table7 (the best setup's
     record beside the paper's), fig10.png, fig11.png and best/."""
@@ -441,9 +464,11 @@ def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "
         setups = [s for s in setups if s["index"] in set(only)]
     for s in setups:
         s["name"] = _setup_name(s)
-    base = RefineRequest(agent=agent, seed=seed, acceptance=acceptance, sigma_is_variance=sigma_is_variance)
+    base = RefineRequest(agent=agent, seed=seed, acceptance=acceptance, sigma_is_variance=sigma_is_variance,
+                         scenario=scenario)
     _sweep_start(out, {"grid": "paper", "agent": agent, "seed": seed, "acceptance": acceptance,
-                       "sigma_is_variance": sigma_is_variance, "setups": setups}, log)
+                       "sigma_is_variance": sigma_is_variance, "setups": setups}
+                 | ({} if scenario is None else {"scenario": scenario}), log)
     results = _run_setups(out, base, setups, log, progress, chunk, devices)
 
     paper = {r["index"]: r for r in paper_tables()["table6_es"]}
@@ -484,7 +509,8 @@ def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "
     plot_evolution(record, out / "fig10.png", f"Successful attempts, setup {best['name']}",
                    attempts=best["generations"] * best["candidates"], paper=p7,
                    paper_attempts=p8["generations"] * p8["candidates"], paper_label="paper, Table 7 (setup 8)")
-    plot_refined_commands(fly_agent(load_agent(agent)), fly_agent(load_agent(out / "best")), out / "fig11.png")
+    plot_refined_commands(fly_agent(load_agent(agent, base.load_scenario())), fly_agent(load_agent(out / "best")),
+                          out / "fig11.png")
     summary = {"grid": "paper", "start": start, "best_setup": best["index"], "best": best["summary"]["best"],
                "setups": [{k: r[k] for k in ("index", "generations", "candidates", "sigma", "dir")}
                           | {k: r["summary"][k] for k in ("best", "successes", "better_than_initial", "wall_s",
@@ -499,7 +525,8 @@ def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "
 
 def refine_sweep_strategies(out: Path, agent: str, generations: int, candidates: int, sigma: float, seed: int = 0,
                             sigma_is_variance: bool = False, strategies: list[str] | None = None, chunk=None,
-                            devices=None, log: Callable[[str], None] = print, progress: bool = True) -> dict:
+                            devices=None, log: Callable[[str], None] = print, progress: bool = True,
+                            scenario: str | None = None) -> dict:
     """The paper's elitist search and the evosax strategies at one equal budget (G x S evaluations,
     the same sigma as each strategy's initial std, the same seed). Writes strategies.csv/.md and
     strategies.png (best-so-far residual velocity against evaluations)."""
@@ -511,13 +538,13 @@ def refine_sweep_strategies(out: Path, agent: str, generations: int, candidates:
     if unknown:
         raise RefineError(f"--strategies: unknown {unknown}; allowed: {', '.join(STRATEGIES)}")
     base = RefineRequest(agent=agent, generations=generations, candidates=candidates, sigma=sigma, seed=seed,
-                         sigma_is_variance=sigma_is_variance)
+                         sigma_is_variance=sigma_is_variance, scenario=scenario)
     for name in strategies:
         replace(base, strategy=name)  # validates (e.g. an odd S for the antithetic strategies)
     setups = [{"index": i, "name": f"{i:02d}-{name}", "strategy": name, "generations": generations,
                "candidates": candidates, "sigma": sigma} for i, name in enumerate(strategies, 1)]
     _sweep_start(out, {"grid": "strategies", "agent": agent, "seed": seed, "sigma_is_variance": sigma_is_variance,
-                       "setups": setups}, log)
+                       "setups": setups} | ({} if scenario is None else {"scenario": scenario}), log)
     results = _run_setups(out, base, setups, log, progress, chunk, devices)
     start = results[0]["summary"]["start"]
     header = ["strategy", "evaluations", "sigma", "std", "evasion_distance_m", "residual_velocity_mps",
