@@ -2,7 +2,8 @@
 # The test command of the README: set up .venv with the test extras (pytest, pytest-xdist, ambiance,
 # and Stable-Baselines3 with a CPU torch for the ecosystem test, onnx + onnxruntime for the export
 # test), then run the whole suite on two pytest-xdist workers, a test file per worker (so the
-# session's one smoke run of `evade reproduce` is made once); they share the compile cache.
+# session's one smoke run of `evade reproduce` is made once), the slowest files first
+# (tests/conftest.py); they share the compile cache.
 # Measured here (docs/testing.md): 872 s on two workers against 1237 s in one process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,4 +12,4 @@ EXTRAS="test,sb3,export${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
 export OMP_NUM_THREADS=1
 # A private compile cache: tests must not depend on what an earlier run left in ~/.cache.
 export EVADE_JAX_CACHE="${EVADE_JAX_CACHE:-$(mktemp -d)}"
-exec .venv/bin/python -m pytest -n "${EVADE_TEST_WORKERS:-2}" --dist loadfile "$@"
+exec .venv/bin/python -m pytest -n "${EVADE_TEST_WORKERS:-2}" --dist loadfile --no-loadscope-reorder "$@"

@@ -20,6 +20,18 @@ import pytest
 SMOKE = ["reproduce", "--preset", "smoke"]
 """The command line of the shared smoke run (without --out)."""
 
+SLOWEST_FIRST = ("test_reproduce.py", "test_optimum.py", "test_sweep.py", "test_offpolicy.py", "test_es.py",
+                 "test_robustness.py", "test_environment.py", "test_objective.py")
+"""Test files by measured wall time, longest first (docs/testing.md). scripts/test.sh hands whole files
+to two pytest-xdist workers in collection order (`--dist loadfile --no-loadscope-reorder`): longest
+first, the two workers finish close together."""
+
+
+def pytest_collection_modifyitems(items):
+    """The slowest files first, every file's tests in their own order (a stable sort)."""
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
 
 @pytest.fixture(scope="session")
 def smoke(tmp_path_factory) -> tuple[Path, float]:
