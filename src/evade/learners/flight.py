@@ -2,12 +2,15 @@
 its end, in one compiled loop. Evaluation, the sweep's per-update evaluation, robustness, the ES
 candidates and reproduce all fly through here.
 
-A *policy* here maps a batch of observations (B, 8) to a batch of actions (B, 2). Three are built in:
+A *policy* here maps a batch of observations (B, 8) to a batch of actions (B, 2), or one observation
+to one action for a single engagement (`batched=False`). Built in:
 - `shared_policy(learner, params, norm)`: one agent's deterministic action (`learner.act`: PPO's and
   SAC's clipped mean, DDPG's actor without noise) for every engagement of the batch, its forward
   pass one batched matrix product (float32: its sums may round differently from a member's);
 - `member_policy(learner, params, norm)`: engagement i flown by member i of a batch of agents
   (params and norm with a leading member axis), each forward pass its own matrix-vector products;
+- `single_policy(learner, params, norm)`: one agent, one engagement, no batch axis (`evade evaluate`,
+  the evaluations during training: the same bits as before the flights were one);
 - any other callable, e.g. the ES's candidates with their forward passes unrolled (evade.learners.es).
 
 `fly` runs a `lax.while_loop` until every engagement has ended (or `max_steps`), so it costs the
@@ -23,7 +26,6 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
-
 import numpy as np
 
 from evade.engagement.scenario import Scenario
