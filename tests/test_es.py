@@ -23,7 +23,7 @@ from evade.environment.env import EscapeEnv
 from evade.experiments import refine as rf
 from evade.learners.flight import fly_agent
 from evade.learners.registry import load_agent
-from evade.experiments.training import _meta
+from evade.experiments.training import run_meta
 from evade.learners import checkpoint as ckpt
 from evade.learners import es
 from evade.learners.common import LearningRateSchedule
@@ -46,7 +46,7 @@ def start(tmp_path_factory):
     out_layer["kernel"] = jnp.zeros_like(out_layer["kernel"])
     out_layer["bias"] = jnp.asarray(CONSTANT_ACTION, jnp.float32)
     d = tmp_path_factory.mktemp("start")
-    meta = _meta(CONFIG, schedule, 0, scenario, env)
+    meta = run_meta(CONFIG, schedule, 0, scenario, env)
     ckpt.save(d / ckpt.FILENAME, ts, {"run": meta, "update": 0, "env_steps": 0})
     (d / "run.json").write_text(json.dumps(meta))
     agent = load_agent(d)

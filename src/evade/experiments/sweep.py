@@ -76,7 +76,8 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
     from evade.environment.env import EscapeEnv
     from evade.experiments import training
     from evade.learners import checkpoint as ckpt
-    from evade.learners.ppo import PPO, PPOConfig, LearningRateSchedule
+    from evade.learners.common import LearningRateSchedule
+    from evade.learners.ppo import PPO, PPOConfig
 
     group_dir = Path(group_dir)
     spec = json.loads((group_dir / "spec.json").read_text())
@@ -90,7 +91,7 @@ def run_group(group_dir: Path, progress: bool = True) -> dict:
     for m in spec["members"]:
         schedule = LearningRateSchedule(jnp.float32(m["lr0"]), jnp.float32(m["k"]))
         members.append(training.Member(Path(spec["runs_dir"]) / member_name(m["index"], m["seed"]), schedule,
-                                       m["seed"], training._meta(config, schedule, m["seed"], scenario, env)))
+                                       m["seed"], training.run_meta(config, schedule, m["seed"], scenario, env)))
     result = training.train_loop(learner, scenario, members, group_dir / ckpt.FILENAME, {"spec": spec},
                                  batched=True, checkpoint_every=int(spec["checkpoint_every"]),
                                  eval_every=int(spec.get("eval_every", 0)) or None, progress=progress,

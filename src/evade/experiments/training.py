@@ -54,7 +54,10 @@ class RunError(ValueError):
     """A run directory cannot be used as asked (exists without --resume, or differs from the request)."""
 
 
-def _meta(config, schedule: LearningRateSchedule, seed: int, scenario: Scenario, env: EscapeEnv, algo: str = "ppo") -> dict:
+def run_meta(config, schedule: LearningRateSchedule, seed: int, scenario: Scenario, env: EscapeEnv,
+             algo: str = "ppo") -> dict:
+    """What a run records in run.json and its checkpoints' metadata (`run`): the learner, its config, the
+    eq. 14 schedule, the seed, the scenario and the virtual engagement."""
     return {
         "algo": algo,
         "config": config.to_dict(),
@@ -295,7 +298,7 @@ def train_run(out: Path, learner, scenario: Scenario, schedule: LearningRateSche
     `eval_every` (updates) flies the deterministic policy as it trains (evaluations.csv, best.msgpack);
     `stop_after_updates` ends early (for tests of resume)."""
     out = Path(out)
-    meta = _meta(learner.config, schedule, seed, scenario, learner.env, algo_name(learner))
+    meta = run_meta(learner.config, schedule, seed, scenario, learner.env, algo_name(learner))
     ckpt_path = out / ckpt.FILENAME
     if ckpt_path.exists() and not resume:
         raise RunError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
