@@ -4,7 +4,7 @@
 # test), then run the whole suite on two pytest-xdist workers, a test file per worker (so the
 # session's one smoke run of `evade reproduce` is made once), the slowest files first
 # (tests/conftest.py); they share the compile cache.
-# Measured here (docs/testing.md): 872 s on two workers against 1237 s in one process.
+# Measured here (docs/testing.md): 818 s on two workers against 1237 s in one process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EXTRAS="test,sb3,export${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
