@@ -62,7 +62,10 @@ def test_the_verdict_and_the_ranking():
     assert objective.rank(o(31, 60, True)) > objective.rank(o(80, 50, True))  # then the residual velocity
     assert objective.rank(o(20, 50, False)) > objective.rank(o(10, 90, False))  # captures: the distance
     assert objective.rank(o(0.5, 100, False)) > objective.rank(o(350, 130, False, True))  # a crash is last
-    assert objective.best([o(20, 50, False), o(31, 60, True), o(31, 60, True)]) is not None
+    pool = [o(20, 50, False), o(31, 60, True), o(33, 61, True), o(80, 40, True)]
+    assert objective.best(pool) is pool[2]  # the fastest escape, not the widest margin
+    ties = [o(31, 60, True), o(31, 60, True)]
+    assert objective.best(ties) is ties[0]  # the first of equals (the training loop keeps the earliest)
     assert objective.best([]) is None
 
 

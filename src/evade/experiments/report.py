@@ -21,17 +21,20 @@ import evade
 from evade.files import atomic_write
 
 
-def machine() -> str:
-    """The CPU model, its core count and the OS, for the run summary."""
-    cpu = platform.processor()
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo on Linux, else what `platform` knows)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+    return platform.processor()
+
+
+def machine() -> str:
+    """The CPU model, its core count and the OS, for the run summary."""
+    return f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
 
 
 def versions() -> dict:
