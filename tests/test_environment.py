@@ -24,6 +24,7 @@ from evade.environment.env import (
     EscapeEnv,
     final_reward,
     reward_params,
+    terminal_reward,
 )
 from evade.environment.virtual import FULL_RESOLUTION, VirtualConfig
 from evade.physics import frames
@@ -299,6 +300,41 @@ def _outcome(d, v, crashed=False):
 def test_final_reward_eq_10_11(d, v, crashed, expected):
     r = float(final_reward(reward_params(), _outcome(d, v, crashed), 30.0))
     assert r == pytest.approx(expected, rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.parametrize("d, v, crashed, expected", [
+    (45.0, 90.0, False, 10.0 * 90.0 + 30.0),  # beyond R_c + margin = 31: eq. 10's value
+    (31.0, 90.0, False, 10.0 * 90.0 + 30.0),  # on the margin: the speed in full
+    (30.0, 90.0, False, 0.9 * 900.0 + 30.0),  # 1 m short (of a 10 m ramp): 90 % of the speed; eq. 10 pays 30 here
+    (26.0, 90.0, False, 0.5 * 900.0 + 26.0),  # mid-ramp
+    (21.0, 90.0, False, 21.0),  # the ramp's foot: eq. 10's capture value, K_d R_c = d
+    (0.5952, 102.5, False, 0.5952),  # the captured plateau as eq. 10
+    (45.0, 90.0, True, 0.0),  # a crash
+])
+def test_margin_reward_is_eq_10_with_a_ramp(d, v, crashed, expected):
+    rp = reward_params(final_mode="margin", margin_m=1.0, ramp_m=10.0)
+    o = _outcome(d, v, crashed)
+    assert float(terminal_reward(rp, o, 30.0)) == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    # The paper's mode is eq. 10, whatever the margin settings.
+    paper = rp._replace(final_mode=jnp.asarray(0, jnp.int32))
+    assert float(terminal_reward(paper, o, 30.0)) == float(final_reward(rp, o, 30.0))
+
+
+def test_margin_reward_has_no_cliff_and_peaks_on_the_margin():
+    """Eq. 10 jumps by 10 v at R_c; the margin reward moves at most 10 v / ramp per metre, so across
+    R_c it changes by ~1e-5 where eq. 10 changes by 900. Along a frontier that trades 1 m/s per metre
+    of distance, its maximum is on R_c + margin (an exact penalty)."""
+    rp = reward_params(final_mode="margin", margin_m=1.0, ramp_m=10.0)
+    below, above = _outcome(30.0 - 1e-6, 90.0), _outcome(30.0 + 1e-6, 90.0)
+    assert float(final_reward(rp, above, 30.0)) - float(final_reward(rp, below, 30.0)) == pytest.approx(900.0, rel=1e-6)
+    assert abs(float(terminal_reward(rp, above, 30.0)) - float(terminal_reward(rp, below, 30.0))) < 1e-3
+    d = np.linspace(20.0, 40.0, 2001)
+    r = [float(terminal_reward(rp, _outcome(x, 100.0 - (x - 20.0), False), 30.0)) for x in d]
+    assert d[int(np.argmax(r))] == pytest.approx(31.0, abs=1e-9)
+    with pytest.raises(ValueError, match="final_mode"):
+        reward_params(final_mode="cliff")
+    with pytest.raises(ValueError, match="ramp_m"):
+        reward_params(final_mode="margin", ramp_m=0.0)
 
 
 def _theta(axes, s):

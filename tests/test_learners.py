@@ -112,6 +112,25 @@ def test_evaluate_prints_the_simulate_keys(tmp_path, scenario, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
+def test_schedule_out_replays_the_agents_flight(tmp_path, scenario, capsys):
+    """`evaluate --schedule-out` writes the flown commands; the plain simulator (`simulate --schedule`,
+    no policy, no float32) flies them to the same outcome: same steps and verdict, distance and speed
+    within 1e-9 (only the degree round trip of the file differs)."""
+    run = tmp_path / "run"
+    train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=0, checkpoint_every=4, progress=False)
+    schedule = tmp_path / "flown.json"
+    assert main(["evaluate", "--agent", str(run), "--json", "--schedule-out", str(schedule)]) == 0
+    flown = json.loads(capsys.readouterr().out)
+    data = json.loads(schedule.read_text())
+    assert len(data["t_s"]) == flown["steps"] - 1  # one target per step flown, t_0 .. t_{n-2}
+    assert max(abs(a) for a in data["alpha_deg"]) > 0.1  # the agent did manoeuvre
+    assert main(["simulate", "--schedule", str(schedule), "--json"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert (replayed["steps"], replayed["escaped"], replayed["crashed"]) == (flown["steps"], flown["escaped"], flown["crashed"])
+    for k in ("evasion_distance_m", "cpa_distance_m", "residual_velocity_mps"):
+        assert replayed[k] == pytest.approx(flown[k], abs=1e-9), k
+
+
 def test_train_cli_rejects_bad_flags(tmp_path, capsys):
     assert main(["train", "ppo", "--out", str(tmp_path / "r"), "--arch", "0,4"]) == 2
     assert "between 1 and 4096" in capsys.readouterr().err

@@ -19,7 +19,7 @@ from evade.cli import main
 from evade.engagement import optimize as opt
 from evade.engagement import simulate as sim
 from evade.engagement.scenario import build_scenario
-from evade.engagement.schedule import Schedule
+from evade.engagement.schedule import Schedule, from_commands
 from evade.experiments import manoeuvres, optimum
 
 REDUCED = opt.OptimizeConfig(starts=6, block_steps=(100, 20), iterations=(40, 20), learning_rate=(0.08, 0.03),
@@ -82,7 +82,7 @@ def test_a_rate_history_replays_exactly_as_a_schedule(scenario):
     steps = int(f.steps[0])
     cmds = np.asarray(jax.jit(opt.command_history)(p, s0, jnp.asarray(rates[:steps])))
     assert np.degrees(cmds[:, 0]).max() == pytest.approx(cfg.efv.alpha_limit_deg)  # the range clip was active
-    schedule = optimum.commands_to_schedule(cmds, cfg.simulation.dt_s, cfg.efv.alpha_limit_deg, cfg.efv.heel_limit_deg)
+    schedule = from_commands(cmds, cfg.simulation.dt_s, cfg.efv.alpha_limit_deg, cfg.efv.heel_limit_deg)
     _check_limits(scenario, schedule)
     traj = sim.fly(scenario, schedule)
     assert traj.outcome["steps"] == steps

@@ -186,6 +186,13 @@ def cmd_evaluate(args) -> int:
     if args.plot:
         for path in figures.plot_engagement(agent.scenario, traj, Path(args.plot), "agent", f"agent {agent.path.parent.name}"):
             _log(f"wrote {path}")
+    if args.schedule_out:
+        from evade.engagement.schedule import trajectory_schedule
+        from evade.files import atomic_write
+
+        schedule = trajectory_schedule(agent.scenario, traj)
+        atomic_write(Path(args.schedule_out), json.dumps(schedule.to_dict()) + "\n")
+        _log(f"wrote {args.schedule_out} ({len(schedule.t_s)} per-step targets; evade simulate --schedule replays it)")
     _print_outcome(traj.outcome, args.json, "agent outcome (deterministic policy)")
     return 0
 

@@ -100,6 +100,9 @@ class SweepPPO(Checkpoints, Scenario, Out):
 class Evaluate(AgentPath, Scenario, Json, Plot):
     scenario: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
     """Fly (and judge) the agent in this scenario instead of the one it was trained on."""
+    schedule_out: str | None = field(default=None, metadata={"metavar": "FILE.json"})
+    """Write the flown commands as an open-loop schedule (one target per step) that
+    `evade simulate --schedule` replays to the same outcome."""
 
 
 @dataclass(kw_only=True)

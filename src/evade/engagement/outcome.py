@@ -42,6 +42,28 @@ def final_reward(o, capture_radius_m, speed_gain=SPEED_GAIN):
     return jnp.where(o.crashed, 0.0, k_v * o.residual_velocity_mps + k_d * capture_radius_m)
 
 
+def margin_reward(o, capture_radius_m, margin_m, ramp_m, speed_gain=SPEED_GAIN):
+    """R_f with its cliff made a ramp (our option, not the paper's; docs/training.md, "The margin
+    reward"):
+
+        K_v v_E(t_{n-1}) clip((d - (R_c + margin - ramp)) / ramp, 0, 1) + K_d R_c,
+
+    K_d = clip(d / R_c, 0, 1) as in eq. 11, and 0 for a crash. Eq. 10 pays the speed in full from
+    d > R_c on and not at all below: a jump of K_v v (~600) at R_c. Here the speed's share rises
+    linearly over the `ramp` metres below R_c + margin, so the reward is continuous in d and a metre
+    short of R_c + margin costs about K_v v / ramp (~70 for a 10 m ramp). Where the speed-distance
+    frontier is less steep than 1 / ramp (m/s per m, times the speed's share) the maximum lies on
+    d = R_c + margin (an exact penalty), and the optimum of a policy trained with noise slides onto
+    that of the deterministic policy as the noise falls, where against the cliff it keeps a margin
+    of many metres (measured, docs/training.md). Below the ramp the reward is eq. 10's: the captured
+    plateau keeps its signal (K_d R_c = d), which a penalty per metre there drowns in the noise of
+    the pass."""
+    start = capture_radius_m + margin_m - ramp_m
+    share = jnp.clip((o.evasion_distance_m - start) * (1.0 / ramp_m), 0.0, 1.0)
+    k_d = jnp.clip(o.evasion_distance_m * (1.0 / capture_radius_m), 0.0, 1.0)
+    return jnp.where(o.crashed, 0.0, speed_gain * o.residual_velocity_mps * share + k_d * capture_radius_m)
+
+
 def escape_velocity(o):
     """The residual velocity of an escape, -inf otherwise: the quantity the ES maximises and compares
     (an escape beats any non-escape, escapes by residual velocity)."""

@@ -110,6 +110,27 @@ class Schedule:
         )
 
 
+def from_commands(commands_rad, dt_s: float, alpha_limit_deg: float, heel_limit_deg: float) -> Schedule:
+    """A per-step command history (n, 2), the commands in force from t_i to t_{i+1}, as a schedule of
+    one target per step. Each target is within one step's rate of the command before it, so the plain
+    simulator reaches it within that step: the schedule reproduces the history exactly (to the degree
+    conversion's rounding). Targets are clamped into the ranges in degrees, where rounding could put
+    16 deg a hair outside."""
+    deg = np.degrees(np.asarray(commands_rad, np.float64))
+    alpha = np.clip(deg[:, 0], -alpha_limit_deg, alpha_limit_deg)
+    heel = np.clip(deg[:, 1], -heel_limit_deg, heel_limit_deg)
+    t = [round(i * dt_s, 9) for i in range(len(deg))]
+    return Schedule(tuple(t), tuple(float(a) for a in alpha), tuple(float(h) for h in heel))
+
+
+def trajectory_schedule(scenario, trajectory) -> Schedule:
+    """The command history of a recorded engagement (an agent's flight, `simulate.Trajectory`) as a
+    schedule the plain simulator replays: states[i + 1].efv_cmd was in force over step i."""
+    efv = scenario.config.efv
+    cmds = np.asarray(trajectory.states.efv_cmd)[1:]
+    return from_commands(cmds, scenario.config.simulation.dt_s, efv.alpha_limit_deg, efv.heel_limit_deg)
+
+
 def hold() -> CommandSchedule:
     """The empty schedule: the commands keep their initial values (no manoeuvre)."""
     return CommandSchedule(

@@ -41,6 +41,13 @@ from evade.physics import vec
 OBS_SIZE = 8
 ACTION_SIZE = 2
 
+FINAL_PAPER, FINAL_MARGIN = 0, 1
+FINAL_MODES = {"paper": FINAL_PAPER, "margin": FINAL_MARGIN}
+"""The terminal reward the learner is paid:
+- paper (default): R_f of eqs. 10-11 (evade.engagement.outcome.final_reward);
+- margin: eq. 10 with the speed's share rising over a ramp below R_c + margin, no cliff at R_c
+  (evade.engagement.outcome.margin_reward; our option, docs/training.md)."""
+
 PV_POTENTIAL, PV_PROSPECTIVE, PV_NONE = 0, 1, 2
 PV_MODES = {"potential": PV_POTENTIAL, "prospective": PV_PROSPECTIVE, "none": PV_NONE}
 """How R_pv is formed from the virtual engagement's outcome:
@@ -66,20 +73,30 @@ class RewardParams(NamedTuple):
     speed_gain: jnp.ndarray  # K_v when escaped (10); R_c of eq. 10-11 is the scenario's capture radius
     prospective_steps: jnp.ndarray  # n_ref of the "prospective" mode
     discount: jnp.ndarray  # gamma of the "potential" mode: the learner's discount
+    final_mode: jnp.ndarray  # int, one of FINAL_MODES: the terminal reward paid
+    margin_m: jnp.ndarray  # the "margin" mode's margin above R_c, m
+    ramp_m: jnp.ndarray  # the "margin" mode's ramp of the speed's share, m
 
 
 def reward_params(
     final_weight: float = 1.0, pe_weight: float = 1.0, pv_weight: float = 1.0, pv_mode: str = "potential",
     speed_gain: float = objective.SPEED_GAIN, prospective_steps: float = 1200.0,
-    discount: float = 1.0,
+    discount: float = 1.0, final_mode: str = "paper", margin_m: float = 1.0, ramp_m: float = 10.0,
 ) -> RewardParams:
     if pv_mode not in PV_MODES:
         raise ValueError(f"pv_mode = {pv_mode!r}; allowed: {', '.join(PV_MODES)}")
+    if final_mode not in FINAL_MODES:
+        raise ValueError(f"final_mode = {final_mode!r}; allowed: {', '.join(FINAL_MODES)}")
+    if not margin_m >= 0.0:
+        raise ValueError(f"margin_m = {margin_m!r} must be >= 0")
+    if not ramp_m > 0.0:
+        raise ValueError(f"ramp_m = {ramp_m!r} must be positive")
     if not 0.0 < discount <= 1.0:
         raise ValueError(f"discount = {discount!r} must be in (0, 1]")
     f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
     return RewardParams(f(final_weight), f(pe_weight), f(pv_weight), jnp.asarray(PV_MODES[pv_mode], jnp.int32),
-                        f(speed_gain), f(prospective_steps), f(discount))
+                        f(speed_gain), f(prospective_steps), f(discount),
+                        jnp.asarray(FINAL_MODES[final_mode], jnp.int32), f(margin_m), f(ramp_m))
 
 
 
@@ -147,6 +164,12 @@ def noisy_observation(key, params: EnvParams, state: EngagementState, std) -> jn
 def final_reward(rp: RewardParams, o: sim.Outcome, capture_radius_m) -> jnp.ndarray:
     """R_f of eqs. 10-11 with this reward's K_v (evade.engagement.outcome.final_reward)."""
     return objective.final_reward(o, capture_radius_m, rp.speed_gain)
+
+
+def terminal_reward(rp: RewardParams, o: sim.Outcome, capture_radius_m) -> jnp.ndarray:
+    """The terminal reward paid to the learner: R_f, or the margin reward (FINAL_MODES)."""
+    margin = objective.margin_reward(o, capture_radius_m, rp.margin_m, rp.ramp_m, rp.speed_gain)
+    return jnp.where(rp.final_mode == FINAL_MARGIN, margin, final_reward(rp, o, capture_radius_m))
 
 
 def los_angle_rate_radps(params: EnvParams, state: EngagementState):
@@ -282,7 +305,7 @@ class EscapeEnv:
             prospective, phi = state.prospective, state.potential
         else:
             prospective, phi = jax.lax.cond(refresh, fly, lambda: (state.prospective, state.potential))
-        r_f = jnp.where(end.ended, final_reward(rp, o, ep.capture_radius_m), 0.0)
+        r_f = jnp.where(end.ended, terminal_reward(rp, o, ep.capture_radius_m), 0.0)
         r_pe = los_angle_rate_radps(params, nxt)
         phi_next = jnp.where(end.ended, 0.0, phi)
         r_pv = jnp.select(

@@ -22,7 +22,7 @@ import numpy as np
 from evade.engagement import simulate as sim
 from evade.engagement.optimize import OptimizeConfig, Result, optimize
 from evade.engagement.scenario import Scenario
-from evade.engagement.schedule import Schedule
+from evade.engagement.schedule import Schedule, from_commands
 from evade.experiments import figures, tables
 from evade.experiments.manoeuvres import Manoeuvre, classical_manoeuvres
 
@@ -40,20 +40,6 @@ class OptimumError(RuntimeError):
 # Part 1: the optimum.
 
 
-def commands_to_schedule(commands_rad: np.ndarray, dt_s: float, alpha_limit_deg: float,
-                         heel_limit_deg: float) -> Schedule:
-    """A per-step command history (n, 2), the commands in force from t_i to t_{i+1}, as a schedule of
-    one target per step. Each target is within one step's rate of the command before it, so the plain
-    simulator reaches it within that step: the schedule reproduces the history exactly (to the degree
-    conversion's rounding). Targets are clamped into the ranges in degrees, where rounding could put
-    16 deg a hair outside."""
-    deg = np.degrees(np.asarray(commands_rad, np.float64))
-    alpha = np.clip(deg[:, 0], -alpha_limit_deg, alpha_limit_deg)
-    heel = np.clip(deg[:, 1], -heel_limit_deg, heel_limit_deg)
-    t = [round(i * dt_s, 9) for i in range(len(deg))]
-    return Schedule(tuple(t), tuple(float(a) for a in alpha), tuple(float(h) for h in heel))
-
-
 @dataclass
 class Optimum:
     """The optimum as the plain simulator flies it."""
@@ -69,7 +55,7 @@ def warm_start_rates(scenario: Scenario, trajectory, horizon_steps: int) -> np.n
     optimiser's per-step rates."""
     from evade.engagement.optimize import rates_from_commands
 
-    cmds = np.asarray(trajectory.states.efv_cmd)[1:]  # states[i + 1].efv_cmd was in force over step i
+    cmds = np.asarray(trajectory.states.efv_cmd)[1:]  # states[i + 1].efv_cmd was in force over step i (schedule.trajectory_schedule)
     return rates_from_commands(scenario.params, scenario.initial_state, cmds[:horizon_steps], horizon_steps)
 
 
@@ -88,7 +74,7 @@ def find_optimum(scenario: Scenario, config: OptimizeConfig = OptimizeConfig(),
 
     n = int(result.flight["steps"])
     cmds = np.asarray(jax.jit(command_history)(scenario.params, scenario.initial_state, result.rates[:n]))
-    schedule = commands_to_schedule(cmds, cfg.simulation.dt_s, cfg.efv.alpha_limit_deg, cfg.efv.heel_limit_deg)
+    schedule = from_commands(cmds, cfg.simulation.dt_s, cfg.efv.alpha_limit_deg, cfg.efv.heel_limit_deg)
     traj = sim.fly(scenario, schedule)
     o = traj.outcome
     gaps = (abs(o["evasion_distance_m"] - result.flight["evasion_distance_m"]),

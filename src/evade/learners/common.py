@@ -34,7 +34,8 @@ def training_params(env_params: EnvParams, config) -> EnvParams:
     discount). The scenario's own gains (K_v, n_ref) are kept; R_c is the scenario's."""
     base = env_params.reward
     rp = reward_params(config.final_weight, config.pe_weight, config.pv_weight, config.pv_mode,
-                       discount=config.gamma)
+                       discount=config.gamma, final_mode=config.final_mode, margin_m=config.margin_m,
+                       ramp_m=config.ramp_m)
     rp = rp._replace(speed_gain=base.speed_gain,
                      prospective_steps=base.prospective_steps)
     return env_params._replace(reward=rp)

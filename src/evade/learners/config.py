@@ -20,7 +20,7 @@ from typing import ClassVar
 
 import jax.numpy as jnp
 
-from evade.environment.env import PV_MODES
+from evade.environment.env import FINAL_MODES, PV_MODES
 from evade.learners.common import LearningRateSchedule
 
 MAX_LAYER = 4096
@@ -66,6 +66,14 @@ class LearnerConfig:
     paper's full reward."""
     pv_mode: str = field(default="potential", metadata={"choices": PV_MODES})
     """How R_pv is formed when pv_weight > 0 (evade.environment.env.PV_MODES)."""
+    final_mode: str = field(default="paper", metadata={"choices": FINAL_MODES})
+    """The terminal reward: paper (R_f, eq. 10) or margin (eq. 10 with the speed's share rising over
+    ramp_m metres below R_c + margin_m instead of jumping at R_c; evade.engagement.outcome.margin_reward)."""
+    margin_m: float = 1.0
+    """The margin mode's margin above the capture radius, m."""
+    ramp_m: float = 10.0
+    """The margin mode's ramp, m: the speed's share of the reward rises from 0 at R_c + margin_m -
+    ramp_m to 1 at R_c + margin_m (a metre short costs ~K_v v / ramp_m)."""
     lr0: float = field(default=1e-3, compare=False)
     """l_B of eq. 14, l_C = l_B ((S_T - S_E) / S_T)^k (Table 2: 1e-3 or 1e-4)."""
     k: float = field(default=2.0, compare=False)
@@ -92,7 +100,13 @@ class LearnerConfig:
             raise ValueError(f"{n}.total_steps = {self.total_steps} is less than one update ({self.batch_size})")
         if self.pv_mode not in PV_MODES:
             raise ValueError(f"{n}.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
-        for name in ("final_weight", "pe_weight", "pv_weight", "reward_scale", "lr0", "k"):
+        if self.final_mode not in FINAL_MODES:
+            raise ValueError(f"{n}.final_mode = {self.final_mode!r}; allowed: {', '.join(FINAL_MODES)}")
+        if not self.margin_m >= 0.0:
+            raise ValueError(f"{n}.margin_m = {self.margin_m!r} must be >= 0")
+        if not self.ramp_m > 0.0:
+            raise ValueError(f"{n}.ramp_m = {self.ramp_m!r} must be positive")
+        for name in ("final_weight", "pe_weight", "pv_weight", "reward_scale", "margin_m", "ramp_m", "lr0", "k"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 raise ValueError(f"{n}.{name} = {v!r} must be a number")
