@@ -58,6 +58,59 @@ def test_config_errors_name_the_field():
         parse_arch("256x3")
 
 
+def test_ppo_trains_on_the_papers_r_pv():
+    """With pv_weight 1 PPO is paid R_pv = gamma Phi(t+1) - Phi(t) (the potential form) on top of the
+    other terms: one rollout with R_pv and one without, from the same state and key (the same actions:
+    a reward does not change them), differ by reward_scale R_pv, whose discounted sum over a whole
+    episode telescopes to -Phi(t0), minus the R_f of the initial state's virtual engagement."""
+    scenario = build_scenario()
+    env = EscapeEnv()
+    base = dict(arch=(8,), num_envs=2, rollout_steps=1500, minibatches=1, total_steps=3000, pe_weight=1.0)
+    on, off = PPO(PPOConfig(**base, pv_weight=1.0), env), PPO(PPOConfig(**base, pv_weight=0.0), env)
+    params = env.default_params(scenario)
+    ts = on.init(jax.random.PRNGKey(0), params, on.config.schedule)
+    _, traj_on = jax.jit(on.rollout)(ts, params)
+    _, traj_off = jax.jit(off.rollout)(ts, params)
+    np.testing.assert_array_equal(np.asarray(traj_on.action), np.asarray(traj_off.action))
+    done = np.asarray(traj_on.done[:, 0])
+    n = int(np.argmax(done))
+    assert done[n] and n > 1000  # one whole episode of environment 0
+    r_pv = (np.asarray(traj_on.reward[: n + 1, 0], np.float64) - np.asarray(traj_off.reward[: n + 1, 0])) / 0.01
+    assert np.count_nonzero(r_pv) > 50  # paid at every refresh of the virtual engagement
+    discounted = float(np.sum(r_pv * on.config.gamma ** np.arange(n + 1)))
+    assert discounted == pytest.approx(-float(params.initial_potential), rel=1e-4)
+
+
+def test_margin_ramp_narrows_with_the_noise(scenario):
+    cfg = PPOConfig(arch=(8,), total_steps=40 * 4096, final_mode="margin", ramp_m=10.0, final_ramp_m=2.0,
+                    final_log_std=-3.0, anneal_fraction=0.5)
+    ppo = PPO(cfg, EscapeEnv())
+    params = EscapeEnv().default_params(scenario)
+    ramps = [float(ppo.training_params(params, jnp.int32(u)).reward.ramp_m) for u in (0, 10, 20, 40)]
+    assert ramps == pytest.approx([10.0, 6.0, 2.0, 2.0])
+    assert float(ppo.annealed_log_std(jnp.int32(10))) == pytest.approx(-1.5)
+    assert float(ppo.training_params(params).reward.ramp_m) == 10.0  # no update: the configured ramp
+    with pytest.raises(ValueError, match="ppo.final_ramp_m"):
+        PPOConfig(final_ramp_m=0.0)
+
+
+def test_ppo_learns_to_escape(tmp_path, scenario):
+    """PPO learns: without a manoeuvre the EFV is hit (PN nulls every weak manoeuvre: evasion
+    distance < 1 m), and the final policy after 1.5M steps of the defaults (64x64, lr0 1e-3, k 2,
+    seed 0) escapes. Measured here: 65.59 m at 46.12 m/s, the full pull-up that PPO walks back to
+    (docs/training.md, "The final policy")."""
+    from evade.engagement.simulate import fly
+    from evade.learners.flight import fly_agent
+    from evade.learners.registry import load_agent
+
+    assert fly(scenario).outcome["evasion_distance_m"] < 1.0
+    config = PPOConfig(arch=(64, 64), total_steps=1_500_000)
+    result = train_ppo(tmp_path / "learned", scenario, config, 1e-3, 2.0, seed=0, checkpoint_every=100, progress=False)
+    assert int(result["state"].update) == config.num_updates  # the final policy, no selection
+    final = fly_agent(load_agent(tmp_path / "learned")).outcome
+    assert final["escaped"] and final["evasion_distance_m"] > 30.0 and not final["crashed"], final
+
+
 def _leaves(ts):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves((ts.params, ts.opt_state, ts.obs_norm))]
 

@@ -78,30 +78,48 @@ def test_a_batched_member_is_the_standalone_run(small_sweep, scenario, tmp_path)
 
 
 def test_table5_puts_the_paper_beside_ours_and_best_is_the_rule(small_sweep):
+    """Table 5 leads with the final policy (the paper's rule), the best evaluation during training
+    beside it; `best/` is the best final policy (an escape first, then the residual velocity), the
+    agent the ES stage refines, and `best_evaluation/` the best evaluated state."""
     out, grid, summary = small_sweep
     paper = {r["index"]: r for r in paper_tables()["table5_ppo"]}
     with open(out / "table5.csv") as f:
         rows = list(csv.DictReader(f))
+    with open(out / "members.csv") as f:
+        members = list(csv.DictReader(f))
     assert [int(r["index"]) for r in rows] == [c.index for c in grid]
     for r in rows:
         p = paper[int(r["index"])]
         assert float(r["paper_evasion_distance_m"]) == p["evasion_distance_m"]
         assert float(r["paper_residual_velocity_mps"]) == p["residual_velocity_mps"]
         assert r["paper_escaped"] == ("yes" if p["evasion_distance_m"] > 30 else "no")
-        assert r["escaped"].endswith("/2")
-    with open(out / "members.csv") as f:
-        members = list(csv.DictReader(f))
-    escaped = [m for m in members if m["escaped"] == "True"]
-    for m in members:  # escaped means > 30 m and no crash
-        assert (m["escaped"] == "True") == (float(m["evasion_distance_m"]) > 30 and m["crashed"] == "False")
-    if escaped:
-        top = max(escaped, key=lambda m: float(m["residual_velocity_mps"]))
+        mine = [m for m in members if m["index"] == r["index"]]
+        assert r["escaped"] == f"{sum(m['final_escaped'] == 'True' for m in mine)}/2"
+        assert r["best_eval_escaped"] == f"{sum(m['escaped'] == 'True' for m in mine)}/2"
+        final_d = [float(m["final_evasion_distance_m"]) for m in mine]
+        assert float(r["evasion_distance_m"].split(" ± ")[0]) == pytest.approx(np.mean(final_d), abs=1e-4)
+        final_cpa = [float(m["final_cpa_distance_m"]) for m in mine]
+        assert float(r["cpa_distance_m"].split(" ± ")[0]) == pytest.approx(np.mean(final_cpa), abs=1e-4)
+    for m in members:  # escaped means > 30 m and no crash; the CPA is never above the sampled distance
+        for prefix in ("", "final_"):
+            assert (m[prefix + "escaped"] == "True") == (float(m[prefix + "evasion_distance_m"]) > 30
+                                                         and m[prefix + "crashed"] == "False")
+            assert float(m[prefix + "cpa_distance_m"]) <= float(m[prefix + "evasion_distance_m"]) + 1e-9
+    final_escapes = [m for m in members if m["final_escaped"] == "True"]
+    if final_escapes:
+        top = max(final_escapes, key=lambda m: float(m["final_residual_velocity_mps"]))
         assert summary["best"]["index"] == int(top["index"]) and summary["best"]["seed"] == int(top["seed"])
-        # The agent handed on is the member's best evaluated state.
-        src = out / "runs" / member_name(int(top["index"]), int(top["seed"])) / "best.msgpack"
+        src = out / "runs" / member_name(int(top["index"]), int(top["seed"])) / ckpt.FILENAME
         assert (out / "best" / ckpt.FILENAME).read_bytes() == src.read_bytes()
     else:
         assert summary["best"] is None and not (out / "best").exists()
+    evaluated = [m for m in members if m["escaped"] == "True"]
+    if evaluated:
+        top = max(evaluated, key=lambda m: float(m["residual_velocity_mps"]))
+        src = out / "runs" / member_name(int(top["index"]), int(top["seed"])) / "best.msgpack"
+        assert (out / "best_evaluation" / ckpt.FILENAME).read_bytes() == src.read_bytes()
+    else:
+        assert summary["best_evaluation"] is None and not (out / "best_evaluation").exists()
 
 
 def test_each_member_is_judged_by_its_best_evaluation(small_sweep):

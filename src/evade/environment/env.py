@@ -51,7 +51,7 @@ FINAL_MODES = {"paper": FINAL_PAPER, "margin": FINAL_MARGIN}
 PV_POTENTIAL, PV_PROSPECTIVE, PV_NONE = 0, 1, 2
 PV_MODES = {"potential": PV_POTENTIAL, "prospective": PV_PROSPECTIVE, "none": PV_NONE}
 """How R_pv is formed from the virtual engagement's outcome:
-- potential (default): R_pv(t) = gamma Phi(t) - Phi(t-1), Phi = R_f of the prospective outcome, and
+- potential (default): R_pv(t) = gamma Phi(t) - Phi(t-1), Phi = the terminal reward (R_f; the margin reward in that mode) of the prospective outcome, and
   Phi = 0 once the episode has ended: potential-based shaping (Ng et al. 1999), whose discounted sum
   telescopes to -Phi(t0), so per-step errors cannot pile up and the optimal policy is unchanged.
   gamma must be the learner's discount (`RewardParams.discount`; PPO.training_params sets it): with gamma = 1
@@ -232,7 +232,7 @@ class EscapeEnv:
                 jnp.radians(jnp.asarray(cfg.efv.alpha_limit_deg)), jnp.radians(jnp.asarray(cfg.efv.heel_limit_deg)),
             ),
             initial_prospective=o0,
-            initial_potential=final_reward(rp, o0, scenario.params.capture_radius_m),
+            initial_potential=terminal_reward(rp, o0, scenario.params.capture_radius_m),
             episode=episode,
         )
 
@@ -299,7 +299,7 @@ class EscapeEnv:
 
         def fly():
             p = prospective_outcome(ep, self.virtual, nxt)
-            return p, final_reward(rp, p, ep.capture_radius_m)
+            return p, terminal_reward(rp, p, ep.capture_radius_m)
 
         if refresh is False:  # statically off: the virtual engagement is not even compiled
             prospective, phi = state.prospective, state.potential

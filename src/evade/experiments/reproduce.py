@@ -278,10 +278,11 @@ def _stage_ppo_sweep(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
         raise ReproduceError(f"ppo.configs = {list(p.configs)}: Table 5 indices are 1-24")
     summary = sweep_ppo(out / "ppo_sweep", scenario, p.config(grid[0].arch), grid, seeds=p.seeds,
                         checkpoint_every=p.checkpoint_every, log=log)
-    best = summary["best"]
+    keys = ("index", "seed", "evasion_distance_m", "residual_velocity_mps")
+    best, best_eval = summary["best"], summary["best_evaluation"]
     head = {"configurations_escaping": summary["configurations_escaping"], "configurations": summary["configurations"],
-            "best": None if best is None else {k: best[k] for k in ("index", "seed", "evasion_distance_m",
-                                                                     "residual_velocity_mps")},
+            "best": None if best is None else {k: best[k] for k in keys},
+            "best_evaluation": None if best_eval is None else {k: best_eval[k] for k in keys + ("best_update",)},
             "wall_s": summary["wall_s"], "peak_rss_mib": summary["peak_rss_mib"]}
     return {"headline": head, "sections": [("PPO sweep (Table 5)", ["ppo_sweep/table5.md"]),
                                            ("PPO training curves (Fig. 9, PPO)", ["ppo_sweep/training_curves.png"])]}

@@ -210,8 +210,10 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
 
 
 def evaluate_members(out: Path, grid: list[Configuration], seeds: int) -> list[dict]:
-    """Each member's result: its best evaluated state (`best.msgpack`) when it was evaluated while
-    training, flown again here, beside its final state's outcome."""
+    """Each member's final policy (the paper's rule: the parameters after the last update), flown
+    again here, beside its best evaluated state during training (`best.msgpack`, a selection; the
+    final state when it was not evaluated while training). The unprefixed columns are the best
+    evaluation's, the `final_` ones the final policy's (the column names older sweeps wrote)."""
     from evade.learners.flight import fly_agent
     from evade.learners.registry import load_agent
     from evade.experiments.training import BEST_FILENAME
@@ -226,12 +228,33 @@ def evaluate_members(out: Path, grid: list[Configuration], seeds: int) -> list[d
             o = fly_agent(load_agent(best_path)).outcome if best_path.exists() else final
             update = ckpt.read_meta(best_path)[0].get("update") if best_path.exists() else None
             rows.append({"index": c.index, "seed": s, "architecture": arch_name(c.arch), "lr0": c.lr0, "k": c.k,
-                         "evasion_distance_m": o["evasion_distance_m"], "residual_velocity_mps": o["residual_velocity_mps"],
+                         "evasion_distance_m": o["evasion_distance_m"], "cpa_distance_m": o["cpa_distance_m"],
+                         "residual_velocity_mps": o["residual_velocity_mps"],
                          "escaped": bool(o["escaped"]), "crashed": bool(o["crashed"]), "best_update": update,
                          "final_evasion_distance_m": final["evasion_distance_m"],
+                         "final_cpa_distance_m": final["cpa_distance_m"],
                          "final_residual_velocity_mps": final["residual_velocity_mps"],
-                         "final_escaped": bool(final["escaped"]), "run": str(d)})
+                         "final_escaped": bool(final["escaped"]), "final_crashed": bool(final["crashed"]),
+                         "run": str(d)})
     return rows
+
+
+def _final(row: dict) -> dict:
+    """A member's final-policy outcome under the unprefixed names (for the selection rules)."""
+    return {"escaped": row["final_escaped"], "crashed": row["final_crashed"],
+            "evasion_distance_m": row["final_evasion_distance_m"],
+            "residual_velocity_mps": row["final_residual_velocity_mps"]}
+
+
+def _copy_agent(src: Path, dst: Path, checkpoint: str):
+    """A member's run folder copied to `dst` (atomically replaced) with `checkpoint` as its agent."""
+    tmp = dst.parent / f".{dst.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    if checkpoint != "checkpoint.msgpack":
+        (tmp / checkpoint).replace(tmp / "checkpoint.msgpack")
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.replace(dst)
 
 
 def _mean_std(values) -> str:
@@ -240,6 +263,12 @@ def _mean_std(values) -> str:
 
 
 def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) -> dict:
+    """members.csv, Table 5 (the final policy, the paper's rule, first; the best evaluation during
+    training beside it, a named selection), `best/` (the best configuration's final policy: the
+    agent the ES stage refines), `best_evaluation/` (the best evaluated state of any member) and
+    best.json."""
+    from evade.engagement.outcome import best as best_of
+
     rows = evaluate_members(out, grid, seeds)
     header = list(rows[0].keys())
     write_table(out / "members", header, [[r[h] for h in header] for r in rows], "PPO sweep: every member")
@@ -250,29 +279,38 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
         mine = [r for r in rows if r["index"] == c.index]
         p = paper.get(c.index, {})
         t5.append([c.index, "-".join(str(n) for n in (8,) + c.arch + (2,)), "relu", int(c.k), c.lr0, steps,
+                   _mean_std([r["final_evasion_distance_m"] for r in mine]),
+                   _mean_std([r["final_cpa_distance_m"] for r in mine]),
+                   _mean_std([r["final_residual_velocity_mps"] for r in mine]),
+                   f"{sum(r['final_escaped'] for r in mine)}/{len(mine)}",
                    _mean_std([r["evasion_distance_m"] for r in mine]), _mean_std([r["residual_velocity_mps"] for r in mine]),
                    f"{sum(r['escaped'] for r in mine)}/{len(mine)}",
                    p.get("evasion_distance_m", ""), p.get("residual_velocity_mps", ""),
                    "" if not p else ("yes" if p["evasion_distance_m"] > paper_radius_m else "no")])
-    header5 = ["index", "architecture", "activation", "k", "lr0", "steps", "evasion_distance_m", "residual_velocity_mps",
-               "escaped", "paper_evasion_distance_m", "paper_residual_velocity_mps", "paper_escaped"]
+    header5 = ["index", "architecture", "activation", "k", "lr0", "steps", "evasion_distance_m", "cpa_distance_m",
+               "residual_velocity_mps", "escaped", "best_eval_evasion_distance_m", "best_eval_residual_velocity_mps",
+               "best_eval_escaped", "paper_evasion_distance_m", "paper_residual_velocity_mps", "paper_escaped"]
     write_table(out / "table5", header5, t5,
-                f"Table 5 analogue: PPO, {steps:,} steps, {seeds} seed(s) (mean ± std), paper beside ours")
-    escaped = [r for r in rows if r["escaped"]]
-    best = max(escaped, key=lambda r: r["residual_velocity_mps"]) if escaped else None
+                f"Table 5 analogue: PPO, {steps:,} steps, {seeds} seed(s) (mean ± std), paper beside ours. "
+                "The first columns are the final policy (the paper's rule); best_eval_* is each member's best "
+                "deterministic evaluation during training (a selection). Escape is judged on the sampled "
+                "evasion distance (scenario page); cpa_distance_m is the sub-step closest approach")
+    best = best_of([r for r in rows if r["final_escaped"]], key=_final)
+    best_eval = best_of([r for r in rows if r["escaped"]])
     if best is not None:
-        dst = out / "best"
-        tmp = out / ".best.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(best["run"], tmp)
-        if (tmp / "best.msgpack").exists():  # the agent is the member's best evaluated state
-            (tmp / "best.msgpack").replace(tmp / "checkpoint.msgpack")
-        shutil.rmtree(dst, ignore_errors=True)
-        tmp.replace(dst)
-    configs_escaping = sum(any(r["escaped"] for r in rows if r["index"] == c.index) for c in grid)
+        _copy_agent(Path(best["run"]), out / "best", "checkpoint.msgpack")
+    if best_eval is not None:
+        evaluated = (Path(best_eval["run"]) / "best.msgpack").exists()
+        _copy_agent(Path(best_eval["run"]), out / "best_evaluation", "best.msgpack" if evaluated else "checkpoint.msgpack")
+    configs_escaping = sum(any(r["final_escaped"] for r in rows if r["index"] == c.index) for c in grid)
     summary = {"steps": steps, "seeds": seeds, "configurations": len(grid),
                "configurations_escaping": configs_escaping,
-               "members_escaping": len(escaped), "members": len(rows), "best": best, "groups": groups,
+               "members_escaping": sum(r["final_escaped"] for r in rows), "members": len(rows),
+               "best": None if best is None else {**best, **_final(best), "cpa_distance_m": best["final_cpa_distance_m"]},
+               "best_evaluation": best_eval,
+               "configurations_escaping_best_eval": sum(any(r["escaped"] for r in rows if r["index"] == c.index)
+                                                        for c in grid),
+               "groups": groups,
                "wall_s": round(sum(g["wall_s"] for g in groups.values()), 1),
                "peak_rss_mib": max(g["peak_rss_mib"] for g in groups.values())}
     atomic_write(out / "best.json", json.dumps(summary, indent=1) + "\n")
@@ -281,11 +319,15 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
     radius_m = json.loads((out / "sweep.json").read_text())["scenario"]["simulation"]["capture_radius_m"]
     plot_sweep_curves(out / "training_curves.png", training_curves(out, grid), radius_m)
     if best:
-        log(f"best: configuration {best['index']} seed {best['seed']}: evasion {best['evasion_distance_m']:.3f} m, "
-            f"residual {best['residual_velocity_mps']:.3f} m/s -> {out / 'best'}")
+        log(f"best final policy: configuration {best['index']} seed {best['seed']}: evasion "
+            f"{best['final_evasion_distance_m']:.3f} m, residual {best['final_residual_velocity_mps']:.3f} m/s -> {out / 'best'}")
     else:
-        log("no member escaped: there is no best agent for the evolution-strategy stage")
-    log(f"{configs_escaping}/{len(grid)} configurations escape (any seed); tables in {out / 'table5.md'}")
+        log("no final policy escaped: there is no best agent for the evolution-strategy stage")
+    if best_eval:
+        log(f"best evaluation during training (a selection): configuration {best_eval['index']} seed "
+            f"{best_eval['seed']} update {best_eval['best_update']}: evasion {best_eval['evasion_distance_m']:.3f} m, "
+            f"residual {best_eval['residual_velocity_mps']:.3f} m/s -> {out / 'best_evaluation'}")
+    log(f"{configs_escaping}/{len(grid)} configurations' final policies escape (any seed); tables in {out / 'table5.md'}")
     return summary
 
 

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from evade.environment.env import EnvParams, reward_params
+from evade.environment.env import EnvParams, reward_params, terminal_reward
 
 
 class LearningRateSchedule(NamedTuple):
@@ -38,4 +38,7 @@ def training_params(env_params: EnvParams, config) -> EnvParams:
                        ramp_m=config.ramp_m)
     rp = rp._replace(speed_gain=base.speed_gain,
                      prospective_steps=base.prospective_steps)
-    return env_params._replace(reward=rp)
+    # Phi (R_pv's potential) is the terminal reward of the prospective outcome: the initial state's
+    # follows the terminal reward's mode.
+    phi0 = terminal_reward(rp, env_params.initial_prospective, env_params.engagement.capture_radius_m)
+    return env_params._replace(reward=rp, initial_potential=phi0)

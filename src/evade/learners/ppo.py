@@ -63,6 +63,12 @@ class PPOConfig(LearnerConfig):
     bound_coef * mean(relu(|mean| - 1)^2) (the "bounds loss" of rl_games). The environment clips
     actions, so a mean beyond the range sees every sample clipped to the same action: the advantages
     vanish and the policy cannot leave the bang-bang corner (measured: the full pull, docs/training.md)."""
+    mean_coef: float = 0.0
+    """Weight of a penalty on the policy mean's square, mean_coef * mean(sum(mean^2)). Where a
+    command sits at its limit (alpha at 16 deg in the full pull-up) every positive rate does the same,
+    so the advantages say nothing about the rate; with a small exploration noise no sample then
+    reverses the pull, and the full pull is a trap. The penalty moves such means to 0, from where
+    the noise reaches both ways (docs/training.md, "The final policy")."""
     normalize_obs: bool = True
     """Running mean/std normalisation of observations (stored in checkpoints)."""
     init_log_std: float = 0.0
@@ -76,7 +82,18 @@ class PPOConfig(LearnerConfig):
     that much noise keeps a wide margin (~65 m at ~46 m/s) instead of trading it for speed near the
     30 m cliff (docs/training.md)."""
     anneal_fraction: float = 1.0
-    """Fraction of total_steps over which the log-std anneals to final_log_std."""
+    """Fraction of total_steps over which the log-std anneals to final_log_std (and the margin
+    reward's ramp to final_ramp_m)."""
+    final_ramp_m: float | None = None
+    """None: the margin reward's ramp is ramp_m throughout. A number: the ramp narrows linearly from
+    ramp_m to this over the first `anneal_fraction` of the run, with the exploration noise: a wide
+    ramp is a gentle slope to learn on while the noise is large, a narrow one puts the optimum on
+    R_c + margin_m (evade.engagement.outcome.margin_reward)."""
+    final_pe_weight: float | None = None
+    """None: R_pe keeps pe_weight throughout. A number: its weight moves linearly from pe_weight to
+    this over the first `anneal_fraction` of the run. R_pe is what leads the policy off the captured
+    plateau (without it no run we measured escaped), and an immediate per-step reward for turning
+    the line of sight, which favours pulling harder than the speed asks for."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -86,6 +103,12 @@ class PPOConfig(LearnerConfig):
         if self.final_log_std is not None and (not isinstance(self.final_log_std, (int, float))
                                                or isinstance(self.final_log_std, bool)):
             raise ValueError(f"ppo.final_log_std = {self.final_log_std!r} must be a number or None")
+        if self.final_ramp_m is not None and (not isinstance(self.final_ramp_m, (int, float))
+                                              or isinstance(self.final_ramp_m, bool) or not self.final_ramp_m > 0):
+            raise ValueError(f"ppo.final_ramp_m = {self.final_ramp_m!r} must be a positive number or None")
+        if self.final_pe_weight is not None and (not isinstance(self.final_pe_weight, (int, float))
+                                                 or isinstance(self.final_pe_weight, bool)):
+            raise ValueError(f"ppo.final_pe_weight = {self.final_pe_weight!r} must be a number or None")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
@@ -166,11 +189,21 @@ class PPO:
 
         return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(lr, eps=1e-5))
 
-    def training_params(self, env_params: EnvParams) -> EnvParams:
+    def training_params(self, env_params: EnvParams, update=None) -> EnvParams:
         """The environment's parameters with this config's reward weights, and the shaping discount
         set to gamma (potential-based shaping must use the learner's discount); shared with SAC and
-        DDPG (evade.learners.common)."""
-        return training_params(env_params, self.config)
+        DDPG (evade.learners.common). After `update` updates, the margin reward's ramp is the
+        annealed one (config.final_ramp_m)."""
+        c = self.config
+        params = training_params(env_params, c)
+        if update is None:
+            return params
+        rp = params.reward
+        if c.final_ramp_m is not None:
+            rp = rp._replace(ramp_m=self.annealed(update, c.ramp_m, c.final_ramp_m).astype(rp.ramp_m.dtype))
+        if c.final_pe_weight is not None:
+            rp = rp._replace(pe_weight=self.annealed(update, c.pe_weight, c.final_pe_weight).astype(rp.pe_weight.dtype))
+        return params._replace(reward=rp)
 
     def init(self, key, env_params: EnvParams, schedule: LearningRateSchedule) -> TrainState:
         c = self.config
@@ -195,13 +228,18 @@ class PPO:
     def annealed_log_std(self, update):
         """The scheduled log-std after `update` updates (config.final_log_std)."""
         c = self.config
+        return self.annealed(update, c.init_log_std, c.final_log_std)
+
+    def annealed(self, update, start: float, end: float):
+        """`start` moved linearly to `end` over the first anneal_fraction of the run, then held."""
+        c = self.config
         frac = jnp.clip(update * c.batch_size / (c.anneal_fraction * c.total_steps), 0.0, 1.0)
-        return jnp.float32(c.init_log_std) + frac * jnp.float32(c.final_log_std - c.init_log_std)
+        return jnp.float32(start) + frac * jnp.float32(end - start)
 
     def rollout(self, ts: TrainState, env_params: EnvParams):
         """rollout_steps steps of every environment under the current policy."""
         c = self.config
-        env_params = self.training_params(env_params)
+        env_params = self.training_params(env_params, ts.update)
         batched_step = jax.vmap(self.env.step_autoreset, in_axes=(0, 0, 0, None, None))
 
         def one(carry, _):
@@ -254,6 +292,8 @@ class PPO:
         total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
         if c.bound_coef:
             total = total + c.bound_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(mean) - 1.0) ** 2, axis=-1))
+        if c.mean_coef:
+            total = total + c.mean_coef * jnp.mean(jnp.sum(mean**2, axis=-1))
         return total, (policy_loss, value_loss, entropy)
 
     def update(self, ts: TrainState, traj: Transition, schedule: LearningRateSchedule):
