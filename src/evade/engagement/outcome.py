@@ -43,8 +43,8 @@ def final_reward(o, capture_radius_m, speed_gain=SPEED_GAIN):
 
 
 def margin_reward(o, capture_radius_m, margin_m, ramp_m, speed_gain=SPEED_GAIN):
-    """R_f with its cliff made a ramp (our option, not the paper's; docs/training.md, "The margin
-    reward"):
+    """R_f with its cliff made a ramp (our option, not the paper's; docs/training.md, "The final
+    policy", measures it):
 
         K_v v_E(t_{n-1}) clip((d - (R_c + margin - ramp)) / ramp, 0, 1) + K_d R_c,
 

@@ -51,9 +51,10 @@ FINAL_MODES = {"paper": FINAL_PAPER, "margin": FINAL_MARGIN}
 PV_POTENTIAL, PV_PROSPECTIVE, PV_NONE = 0, 1, 2
 PV_MODES = {"potential": PV_POTENTIAL, "prospective": PV_PROSPECTIVE, "none": PV_NONE}
 """How R_pv is formed from the virtual engagement's outcome:
-- potential (default): R_pv(t) = gamma Phi(t) - Phi(t-1), Phi = the terminal reward (R_f; the margin reward in that mode) of the prospective outcome, and
-  Phi = 0 once the episode has ended: potential-based shaping (Ng et al. 1999), whose discounted sum
-  telescopes to -Phi(t0), so per-step errors cannot pile up and the optimal policy is unchanged.
+- potential (default): R_pv(t) = gamma Phi(t) - Phi(t-1), Phi = the terminal reward (R_f, or the
+  margin reward in that mode) of the prospective outcome, and Phi = 0 once the episode has ended:
+  potential-based shaping (Ng et al. 1999), whose discounted sum telescopes to -Phi(t0), so per-step
+  errors cannot pile up and the optimal policy is unchanged.
   gamma must be the learner's discount (`RewardParams.discount`; PPO.training_params sets it): with gamma = 1
   under a discounting learner, a policy that makes Phi optimistic early and lets it fall late is paid
   for it (measured: PPO learned to crash-dive, the virtual engagement's fixed-command flight passing

@@ -55,7 +55,7 @@ def warm_start_rates(scenario: Scenario, trajectory, horizon_steps: int) -> np.n
     optimiser's per-step rates."""
     from evade.engagement.optimize import rates_from_commands
 
-    cmds = np.asarray(trajectory.states.efv_cmd)[1:]  # states[i + 1].efv_cmd was in force over step i (schedule.trajectory_schedule)
+    cmds = np.asarray(trajectory.states.efv_cmd)[1:]  # states[i + 1].efv_cmd was in force over step i
     return rates_from_commands(scenario.params, scenario.initial_state, cmds[:horizon_steps], horizon_steps)
 
 

@@ -247,12 +247,16 @@ def _final(row: dict) -> dict:
 
 
 def _copy_agent(src: Path, dst: Path, checkpoint: str):
-    """A member's run folder copied to `dst` (atomically replaced) with `checkpoint` as its agent."""
+    """A member's run folder copied to `dst` (atomically replaced) with `checkpoint` as its agent, and
+    no other state (the final policy's copy drops the member's best.msgpack)."""
+    from evade.experiments.training import BEST_FILENAME
+
     tmp = dst.parent / f".{dst.name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(src, tmp)
     if checkpoint != "checkpoint.msgpack":
         (tmp / checkpoint).replace(tmp / "checkpoint.msgpack")
+    (tmp / BEST_FILENAME).unlink(missing_ok=True)
     shutil.rmtree(dst, ignore_errors=True)
     tmp.replace(dst)
 
