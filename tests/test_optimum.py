@@ -24,7 +24,11 @@ from evade.experiments import manoeuvres, optimum
 
 REDUCED = opt.OptimizeConfig(starts=6, block_steps=(100, 20), iterations=(40, 20), learning_rate=(0.08, 0.03),
                              polish_rounds=3)
-SEEDS = (0, 1)
+SEEDS = (0,)
+"""One seed's optimum from random starts. A second seed's answer from random starts alone lands in
+another basin (REDUCED measured 67.905 vs 67.991 m/s; docs/optimum.md), so its agreement was an
+expected failure that could not fail; that warm-started seeds agree is
+test_a_warm_start_is_never_lost_and_makes_seeds_agree."""
 
 
 @pytest.fixture(scope="module")
@@ -137,15 +141,6 @@ def test_latest_pull_up_is_the_latest(scenario, classical):
     assert b.outcome["escaped"] and not sim.fly(scenario, later).outcome["escaped"]
 
 
-@pytest.mark.xfail(strict=False, reason="from random starts alone the seeds' best starts land in different basins "
-                   "(REDUCED measured 67.905 vs 67.991 m/s; the CLI's 16-start runs 68.60-69.10 m/s, docs/optimum.md); "
-                   "warm-started they agree (test_a_warm_start_is_never_lost_and_makes_seeds_agree)")
-def test_two_seeds_agree(optima):
-    """The best value over starts, from two seeds' random starts alone (REDUCED configuration)."""
-    v = [o.outcome["residual_velocity_mps"] for o in optima.values()]
-    assert abs(v[0] - v[1]) <= 0.05, v
-
-
 def test_gap_table_and_the_bound(tmp_path, optima, classical):
     o = optima[SEEDS[0]].outcome
     agents = {"slow": dict(o, residual_velocity_mps=o["residual_velocity_mps"] - 6.5),
@@ -192,7 +187,7 @@ def test_a_warm_start_is_never_lost_and_makes_seeds_agree(scenario):
     assert abs(float(replay.evasion_distance_m) - flight.outcome["evasion_distance_m"]) < 1e-9
     short = dataclasses.replace(REDUCED, iterations=(2, 2), polish_rounds=1)
     found = [optimum.find_optimum(scenario, dataclasses.replace(short, seed=s), warm_starts=[flight]).outcome
-             for s in SEEDS]
+             for s in (0, 1)]
     for o in found:
         assert o["escaped"] and o["residual_velocity_mps"] >= v0 - 1e-9
     assert abs(found[0]["residual_velocity_mps"] - found[1]["residual_velocity_mps"]) <= 0.05
