@@ -123,12 +123,18 @@ def from_commands(commands_rad, dt_s: float, alpha_limit_deg: float, heel_limit_
     return Schedule(tuple(t), tuple(float(a) for a in alpha), tuple(float(h) for h in heel))
 
 
+def trajectory_commands(trajectory) -> np.ndarray:
+    """The per-step command history (n, 2) of a recorded engagement (`simulate.Trajectory`):
+    states[i + 1].efv_cmd was in force over step i."""
+    return np.asarray(trajectory.states.efv_cmd)[1:]
+
+
 def trajectory_schedule(scenario, trajectory) -> Schedule:
-    """The command history of a recorded engagement (an agent's flight, `simulate.Trajectory`) as a
-    schedule the plain simulator replays: states[i + 1].efv_cmd was in force over step i."""
+    """The command history of a recorded engagement (an agent's flight) as a schedule the plain
+    simulator replays."""
     efv = scenario.config.efv
-    cmds = np.asarray(trajectory.states.efv_cmd)[1:]
-    return from_commands(cmds, scenario.config.simulation.dt_s, efv.alpha_limit_deg, efv.heel_limit_deg)
+    return from_commands(trajectory_commands(trajectory), scenario.config.simulation.dt_s, efv.alpha_limit_deg,
+                         efv.heel_limit_deg)
 
 
 def hold() -> CommandSchedule:

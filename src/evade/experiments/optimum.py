@@ -22,7 +22,7 @@ import numpy as np
 from evade.engagement import simulate as sim
 from evade.engagement.optimize import OptimizeConfig, Result, optimize
 from evade.engagement.scenario import Scenario
-from evade.engagement.schedule import Schedule, from_commands
+from evade.engagement.schedule import Schedule, from_commands, trajectory_commands
 from evade.experiments import figures, tables
 from evade.experiments.manoeuvres import Manoeuvre, classical_manoeuvres
 
@@ -55,7 +55,7 @@ def warm_start_rates(scenario: Scenario, trajectory, horizon_steps: int) -> np.n
     optimiser's per-step rates."""
     from evade.engagement.optimize import rates_from_commands
 
-    cmds = np.asarray(trajectory.states.efv_cmd)[1:]  # states[i + 1].efv_cmd was in force over step i
+    cmds = trajectory_commands(trajectory)
     return rates_from_commands(scenario.params, scenario.initial_state, cmds[:horizon_steps], horizon_steps)
 
 

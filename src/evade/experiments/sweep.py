@@ -310,7 +310,8 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
     summary = {"steps": steps, "seeds": seeds, "configurations": len(grid),
                "configurations_escaping": configs_escaping,
                "members_escaping": sum(r["final_escaped"] for r in rows), "members": len(rows),
-               "best": None if best is None else {**best, **_final(best), "cpa_distance_m": best["final_cpa_distance_m"]},
+               "best": None if best is None else {**{k: v for k, v in best.items() if k != "best_update"}, **_final(best),
+                                                  "cpa_distance_m": best["final_cpa_distance_m"]},
                "best_evaluation": best_eval,
                "configurations_escaping_best_eval": sum(any(r["escaped"] for r in rows if r["index"] == c.index)
                                                         for c in grid),

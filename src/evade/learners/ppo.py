@@ -100,15 +100,12 @@ class PPOConfig(LearnerConfig):
         if self.batch_size % self.minibatches:
             raise ValueError(f"ppo.minibatches = {self.minibatches} must divide the batch, num_envs * "
                              f"rollout_steps ({self.batch_size})")
-        if self.final_log_std is not None and (not isinstance(self.final_log_std, (int, float))
-                                               or isinstance(self.final_log_std, bool)):
-            raise ValueError(f"ppo.final_log_std = {self.final_log_std!r} must be a number or None")
-        if self.final_ramp_m is not None and (not isinstance(self.final_ramp_m, (int, float))
-                                              or isinstance(self.final_ramp_m, bool) or not self.final_ramp_m > 0):
+        for name in ("final_log_std", "final_ramp_m", "final_pe_weight"):  # the annealed targets
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
+                raise ValueError(f"ppo.{name} = {v!r} must be a number or None")
+        if self.final_ramp_m is not None and not self.final_ramp_m > 0:
             raise ValueError(f"ppo.final_ramp_m = {self.final_ramp_m!r} must be a positive number or None")
-        if self.final_pe_weight is not None and (not isinstance(self.final_pe_weight, (int, float))
-                                                 or isinstance(self.final_pe_weight, bool)):
-            raise ValueError(f"ppo.final_pe_weight = {self.final_pe_weight!r} must be a number or None")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
