@@ -110,6 +110,30 @@ def test_robustness_blocks_on_the_cluster_equal_the_local_ones(cluster, agent_di
         assert [int(r["index"]) for r in csv.DictReader(f)] == list(range(2 * N_SAMPLES))
 
 
+def test_refine_sweep_setups_on_the_cluster_equal_the_local_ones(cluster, agent_dir, tmp_path, monkeypatch):
+    """A miniature Table 6 of two ES setups: two Ray tasks, one fresh worker process each, writing
+    their folders into --out themselves; every setup's record and the tables are the local backend's
+    bit for bit (the wall times aside)."""
+    from evade.experiments import refine as rf
+
+    setups = [{"index": 1, "generations": 1, "candidates": 4, "sigma": 0.01},
+              {"index": 9, "generations": 2, "candidates": 2, "sigma": 1.0}]
+    monkeypatch.setattr(rf, "paper_setups", lambda: [dict(s) for s in setups])  # read here, on the driver
+    args = ["refine-sweep", "--agent", str(agent_dir), "--only", "1,9", "--chunk", "2", "--devices", "1", "--quiet"]
+    assert main(args + ["--out", str(tmp_path / "local")]) == 0
+    cluster.ready()
+    assert main(args + ["--backend", "ray", "--ray-address", cluster.address, "--out", str(tmp_path / "ray")]) == 0
+    for name in ("01-G1-S4-sigma0.01", "09-G2-S2-sigma1"):
+        rows = [(tmp_path / d / "setups" / name / "attempts.csv").read_text() for d in ("local", "ray")]
+        assert rows[0] == rows[1] and len(rows[0].splitlines()) == 1 + 1 + 4, name  # header, start, 4 candidates
+    for name in ("table6.csv", "table7.csv"):
+        tables = []
+        for d in ("local", "ray"):
+            with open(tmp_path / d / name) as f:
+                tables.append([{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)])
+        assert tables[0] == tables[1] and tables[0], name
+
+
 def _hold(started: str, release: str) -> None:
     """A task that keeps its node's CPU until the file `release` exists."""
     from pathlib import Path

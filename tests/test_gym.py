@@ -248,7 +248,7 @@ def test_rgb_array_render(scenario, env):
 
 # --- 6. a real client: Stable-Baselines3 PPO ----------------------------------------------------
 
-def test_sb3_ppo_trains_and_predicts(scenario):
+def test_sb3_ppo_trains_and_predicts(scenario, tmp_path, monkeypatch):
     torch = pytest.importorskip("torch", reason="the sb3 extra (torch) is not installed")
     sb3 = pytest.importorskip("stable_baselines3", reason="the sb3 extra (stable-baselines3) is not installed")
     from stable_baselines3.common.callbacks import BaseCallback
@@ -275,6 +275,7 @@ def test_sb3_ppo_trains_and_predicts(scenario):
                 self.sums = dict.fromkeys(self.sums, 0.0)
             return True
 
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3"))  # SB3's logger folder, else one left in /tmp per run
     env = gymnasium.make(ENV_ID)
     model = sb3.PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=2, seed=0, device="cpu")
     before = [p.detach().clone() for p in model.policy.parameters()]

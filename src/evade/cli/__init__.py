@@ -363,7 +363,8 @@ def _refine_request(args):
     from evade.experiments.refine import RefineRequest
     from evade.learners.checkpoint import resolve
 
-    return flags.from_args(RefineRequest, args, agent=str(resolve(args.agent).resolve()))
+    scenario = {} if args.scenario is None else {"scenario": str(Path(args.scenario).resolve())}
+    return flags.from_args(RefineRequest, args, agent=str(resolve(args.agent).resolve()), **scenario)
 
 
 def cmd_refine(args) -> int:
@@ -387,6 +388,7 @@ def cmd_refine_sweep(args) -> int:
     from evade.experiments.refine import RefineError, refine_sweep_paper, refine_sweep_strategies
     from evade.learners.checkpoint import CheckpointError
 
+    backend = _backend(args)
     try:
         request = _refine_request(args)  # checks the agent and the shared flags
         if args.grid == "paper":
@@ -396,7 +398,8 @@ def cmd_refine_sweep(args) -> int:
             _log(f"evade refine-sweep: Table 6's setups{'' if not only else f' {only}'} from {request.agent} -> {args.out}")
             summary = refine_sweep_paper(Path(args.out), request.agent, seed=request.seed, acceptance=request.acceptance,
                                          sigma_is_variance=request.sigma_is_variance, only=only, chunk=args.chunk,
-                                         devices=args.devices, log=_log, scenario=request.scenario)
+                                         devices=args.devices, log=_log, scenario=request.scenario,
+                                         backend=backend)
         elif args.grid == "strategies":
             strategies = args.strategies.split(",") if args.strategies else None
             _log(f"evade refine-sweep: strategies at G={request.generations} x S={request.candidates}, "
@@ -404,7 +407,7 @@ def cmd_refine_sweep(args) -> int:
             summary = refine_sweep_strategies(Path(args.out), request.agent, request.generations, request.candidates,
                                               request.sigma, seed=request.seed, sigma_is_variance=request.sigma_is_variance,
                                               strategies=strategies, chunk=args.chunk, devices=args.devices, log=_log,
-                                              scenario=request.scenario)
+                                              scenario=request.scenario, backend=backend)
         else:
             raise RefineError(f"--grid {args.grid!r}: 'paper' (Table 6's 12 setups) or 'strategies' "
                               f"(the evosax strategies beside the elitist search at one budget)")

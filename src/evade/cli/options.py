@@ -139,7 +139,7 @@ class Refine(Out, Json):
 
 
 @dataclass(kw_only=True)
-class RefineSweep:
+class RefineSweep(Backend):
     grid: str = "paper"
     """paper (Table 6's 12 setups) or strategies (the evosax strategies beside the elitist search at one
     budget)."""

@@ -35,6 +35,7 @@ import csv
 import io
 import re
 import struct
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -67,6 +68,23 @@ def _cell(value: bool | int | float) -> str:
     return repr(value)  # the shortest exact form; 'nan', 'inf', '-inf' for the non-finite
 
 
+def _summary_writer_class():
+    """tensorboardX's SummaryWriter, imported without torch. tensorboardX imports torch whenever it is
+    installed (to accept torch tensors, which we never pass), and that import costs seconds in every
+    process that logs (the sweep's group workers, each Ray task); torch is hidden while tensorboardX
+    loads (a None in sys.modules makes `import torch` raise ImportError, which tensorboardX catches),
+    and importable again at once for whatever else wants it (Stable-Baselines3)."""
+    hide = "torch" not in sys.modules
+    if hide:
+        sys.modules["torch"] = None
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        if hide and sys.modules.get("torch", 0) is None:
+            del sys.modules["torch"]
+    return SummaryWriter
+
+
 class MetricsLog:
     """Writes scalars of a run to `run_dir/tensorboard` (TensorBoard event files, with tensorboardX)
     and `run_dir/metrics.csv`; see the module docstring for the CSV's columns, non-finite values and
@@ -79,8 +97,7 @@ class MetricsLog:
     a `with` block) flushes and closes."""
 
     def __init__(self, run_dir: str | Path, start_step: int = 0, columns: tuple[str, ...] = ()):
-        from tensorboardX import SummaryWriter
-
+        SummaryWriter = _summary_writer_class()
         self.run_dir = Path(run_dir)
         self.csv_path = self.run_dir / CSV_FILENAME
         self.tensorboard_dir = self.run_dir / TENSORBOARD_DIR

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from evade.engagement.config import MAX_SEED
+from evade.experiments.distributed import BackendError, LocalBackend, Unit, UnitError, backend_or_local, where
 from evade.experiments.metrics import MetricsLog
 from evade.experiments.paper import paper_tables
 from evade.experiments.progress import Progress
@@ -437,24 +438,66 @@ def _sweep_start(out: Path, request: dict, log) -> None:
         write_json(path, request)
 
 
-def _run_setups(out: Path, base: RefineRequest, setups: list[dict], log, progress: bool, chunk, devices) -> list[dict]:
+def refine_setup_task(setup_dir: str, request: dict, chunk: int | None, devices: int | None) -> dict:
+    """One sweep setup as a Ray task (--backend ray): `refine` into its own folder, in a worker process
+    Ray starts for it alone; `refine` resumes from the setup's search checkpoint, so a retry after a
+    dead worker or node loses at most the generation it was flying. The task reads the start agent and
+    writes the setup's folder itself: both must be on a filesystem that every node mounts at the same
+    path (docs/distributed.md). Returns the setup's summary."""
+    for path in (request["agent"], request.get("scenario")):
+        if path is not None and not Path(path).exists():
+            raise RefineError(f"{path} is not on {where()['host']}: the start agent, its scenario and --out must be "
+                              f"on a filesystem that every node mounts at the same path (docs/distributed.md)")
+    return refine(Path(setup_dir), RefineRequest(**request), chunk=chunk, devices=devices, progress=False)
+
+
+def _run_setups(out: Path, base: RefineRequest, setups: list[dict], log, progress: bool, chunk, devices,
+                backend=None) -> list[dict]:
+    """Every setup's summary, in order: those finished earlier read back, the others run on `backend`
+    (None: here, one after another), one unit of work each."""
+    backend = backend_or_local(backend)
     total = sum(s["generations"] * s["candidates"] for s in setups)
-    done_evals, results = 0, []
+    n = len(setups)
+    summaries, units, labels = {}, [], {}
+    done_evals = 0
     for i, s in enumerate(setups, 1):
         req = replace(base, generations=s["generations"], candidates=s["candidates"], sigma=s["sigma"],
                       strategy=s.get("strategy", base.strategy))
         d = out / "setups" / s["name"]
         summary = load_summary(d)
-        if summary is None:
-            log(f"[{i}/{len(setups)}] {s['name']}: {req.evaluations:,} evaluations "
-                f"({done_evals:,}/{total:,} of the sweep done)")
-            summary = refine(d, req, chunk=chunk, devices=devices, log=log, progress=progress,
-                             progress_prefix=f"[{i}/{len(setups)}] ")
-        else:
-            log(f"[{i}/{len(setups)}] {s['name']}: finished earlier")
+        if summary is not None:
+            log(f"[{i}/{n}] {s['name']}: finished earlier")
+            summaries[s["name"]] = summary
+            done_evals += req.evaluations
+            continue
+        unit = Unit(f"setup {s['name']}", refine_setup_task,
+                    {"setup_dir": str(d.resolve()), "request": req.to_dict(), "chunk": chunk, "devices": devices},
+                    gpu=True, fresh_process=True,
+                    local=lambda d=d, req=req, i=i: refine(d, req, chunk=chunk, devices=devices, log=log,
+                                                           progress=progress, progress_prefix=f"[{i}/{n}] "))
+        labels[unit.name] = (i, s, req)
+        units.append(unit)
+
+    def started(unit) -> None:
+        i, s, req = labels[unit.name]
+        log(f"[{i}/{n}] {s['name']}: {req.evaluations:,} evaluations ({done_evals:,}/{total:,} of the sweep done)")
+
+    def finished(unit, summary) -> None:
+        nonlocal done_evals
+        i, s, req = labels[unit.name]
+        summaries[s["name"]] = summary
         done_evals += req.evaluations
-        results.append(dict(s, summary=summary, dir=str(d)))
-    return results
+        if not isinstance(backend, LocalBackend):  # here, refine logged its own end
+            log(f"[{i}/{n}] {s['name']}: done, {summary['successes']} successes in {summary['wall_s']:.0f} s "
+                f"({done_evals:,}/{total:,} of the sweep done)")
+
+    try:
+        backend.run(units, log=log, on_start=started, on_done=finished)
+    except UnitError as err:
+        raise RefineError(f"{err}; rerun the same command to resume") from err
+    except BackendError as err:
+        raise RefineError(str(err)) from err
+    return [dict(s, summary=summaries[s["name"]], dir=str(out / "setups" / s["name"])) for s in setups]
 
 
 def _copy_best(out: Path, results: list[dict]) -> dict:
@@ -472,10 +515,12 @@ def _copy_best(out: Path, results: list[dict]) -> dict:
 
 def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "sequential",
                        sigma_is_variance: bool = False, only: list[int] | None = None, chunk=None, devices=None,
-                       log: Callable[[str], None] = print, progress: bool = True, scenario: str | None = None) -> dict:
+                       log: Callable[[str], None] = print, progress: bool = True, scenario: str | None = None,
+                       backend=None) -> dict:
     """Table 6's setups from one start (all with the same seed: common random numbers, so setups
-    that differ only in sigma try the same directions). Writes table6, table7 (the best setup's
-    record beside the paper's), fig10.png, fig11.png and best/."""
+    that differ only in sigma try the same directions), each a unit of work on `backend` (None: here,
+    one after another). Writes table6, table7 (the best setup's record beside the paper's),
+    fig10.png, fig11.png and best/."""
     from evade.learners.flight import fly_agent
     from evade.learners.registry import load_agent
 
@@ -493,7 +538,7 @@ def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "
     _sweep_start(out, {"grid": "paper", "agent": agent, "seed": seed, "acceptance": acceptance,
                        "sigma_is_variance": sigma_is_variance, "setups": setups}
                  | ({} if scenario is None else {"scenario": scenario}), log)
-    results = _run_setups(out, base, setups, log, progress, chunk, devices)
+    results = _run_setups(out, base, setups, log, progress, chunk, devices, backend)
 
     paper = {r["index"]: r for r in paper_tables()["table6_es"]}
     start = results[0]["summary"]["start"]
@@ -550,9 +595,10 @@ def refine_sweep_paper(out: Path, agent: str, seed: int = 0, acceptance: str = "
 def refine_sweep_strategies(out: Path, agent: str, generations: int, candidates: int, sigma: float, seed: int = 0,
                             sigma_is_variance: bool = False, strategies: list[str] | None = None, chunk=None,
                             devices=None, log: Callable[[str], None] = print, progress: bool = True,
-                            scenario: str | None = None) -> dict:
+                            scenario: str | None = None, backend=None) -> dict:
     """The paper's elitist search and the evosax strategies at one equal budget (G x S evaluations,
-    the same sigma as each strategy's initial std, the same seed). Writes strategies.csv/.md and
+    the same sigma as each strategy's initial std, the same seed), each a unit of work on `backend`
+    (None: here, one after another). Writes strategies.csv/.md and
     strategies.png (best-so-far residual velocity against evaluations)."""
     from evade.learners.es import STRATEGIES
 
@@ -569,7 +615,7 @@ def refine_sweep_strategies(out: Path, agent: str, generations: int, candidates:
                "candidates": candidates, "sigma": sigma} for i, name in enumerate(strategies, 1)]
     _sweep_start(out, {"grid": "strategies", "agent": agent, "seed": seed, "sigma_is_variance": sigma_is_variance,
                        "setups": setups} | ({} if scenario is None else {"scenario": scenario}), log)
-    results = _run_setups(out, base, setups, log, progress, chunk, devices)
+    results = _run_setups(out, base, setups, log, progress, chunk, devices, backend)
     start = results[0]["summary"]["start"]
     header = ["strategy", "evaluations", "sigma", "std", "evasion_distance_m", "residual_velocity_mps",
               "improvement_mps", "better_than_initial", "successes", "best_attempt", "wall_s"]

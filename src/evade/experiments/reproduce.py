@@ -359,8 +359,9 @@ def _stage_sac_ddpg(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
                                                                          "comparison/fig9.png"])]}
 
 
-def _stage_es(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
-    """The ES refinement of the sweep's best agent: Table 6's setups (paper preset) or one refinement."""
+def _stage_es(scenario: Scenario, out: Path, b: Budgets, log, backend=None) -> dict:
+    """The ES refinement of the sweep's best agent: Table 6's setups (paper preset), each a unit of
+    work on `backend`, or one refinement (here)."""
     from evade.experiments.refine import RefineRequest, refine, refine_sweep_paper
     from evade.learners import checkpoint as ckpt
 
@@ -374,7 +375,8 @@ def _stage_es(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
         log(f"      {note}")
     e = b.es
     if e.setups:
-        summary = refine_sweep_paper(out / "es", str(best / ckpt.FILENAME), only=list(e.setups), log=log)
+        summary = refine_sweep_paper(out / "es", str((best / ckpt.FILENAME).resolve()), only=list(e.setups), log=log,
+                                     backend=backend)
         return {"headline": {k: summary[k] for k in ("evaluations", "wall_s") if k in summary},
                 "sections": [("ES refinement (Table 6)", ["es/table6.md"]),
                              ("ES record of the best setup (Table 7, Fig. 10) and commands (Fig. 11)",
@@ -486,7 +488,7 @@ STAGE_FUNCS: dict[str, Callable | None] = {
 }
 """None: the stage is not built yet (reported as not run)."""
 
-BACKEND_STAGES = ("ppo_sweep", "robustness")
+BACKEND_STAGES = ("ppo_sweep", "es_refinement", "robustness")
 """The stages whose units of work run on --backend (evade.experiments.distributed); the others run here."""
 
 
