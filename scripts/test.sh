@@ -12,4 +12,9 @@ EXTRAS="test,sb3,export,distributed${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
 export OMP_NUM_THREADS=1
 # A private compile cache: tests must not depend on what an earlier run left in ~/.cache.
 export EVADE_JAX_CACHE="${EVADE_JAX_CACHE:-$(mktemp -d)}"
-exec .venv/bin/python -m pytest -n "${EVADE_TEST_WORKERS:-2}" --dist loadfile --no-loadscope-reorder "$@"
+# Each test's time (setup, call and teardown) goes to a JUnit XML file; scripts/suite_times.py sums it
+# per file (docs/testing.md, "A map of the suite").
+report="${EVADE_TEST_REPORT:-.test-results/junit.xml}"
+mkdir -p "$(dirname "$report")"
+exec .venv/bin/python -m pytest -n "${EVADE_TEST_WORKERS:-2}" --dist loadfile --no-loadscope-reorder \
+    --junitxml="$report" -o junit_duration_report=total "$@"

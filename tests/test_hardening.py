@@ -115,13 +115,13 @@ def _interrupt_after(monkeypatch, calls: int):
 
 def test_ctrl_c_saves_and_the_resume_is_the_straight_run(tmp_path, scenario, straight, monkeypatch):
     run = tmp_path / "run"
-    _interrupt_after(monkeypatch, 2)  # in the second chunk of two updates: updates 3-4 are lost
+    _interrupt_after(monkeypatch, 3)  # in the third chunk of one update (straight's compiled chunk): update 3 is lost
     with pytest.raises(TrainingInterrupted) as exc:
-        train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=2, progress=False)
+        train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=1, progress=False)
     assert exc.value.update == 2 and exc.value.env_steps == 2 * TINY.batch_size
     assert ckpt.read_meta(run / ckpt.FILENAME)[0]["update"] == 2
     monkeypatch.undo()
-    resumed = train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=2, progress=False, resume=True)
+    resumed = train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=1, progress=False, resume=True)
     for x, y in zip(_leaves(straight), _leaves(resumed)):
         np.testing.assert_array_equal(x, y)
     assert (run / "episodes.csv").read_text() == (Path(straight["out"]) / "episodes.csv").read_text()
@@ -142,13 +142,13 @@ def test_ctrl_c_on_the_command_line_exits_130_with_the_resume_command(tmp_path, 
 
 
 def test_a_finished_run_extends_with_more_steps_and_refuses_fewer(tmp_path, scenario):
-    run = tmp_path / "run"
-    train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=3, progress=False)
+    run = tmp_path / "run"  # a checkpoint every update, as `straight`: its compiled chunk serves both runs here
+    train_ppo(run, scenario, TINY, 1e-3, 2.0, seed=3, checkpoint_every=1, progress=False)
     longer = dataclasses.replace(TINY, total_steps=2 * TINY.total_steps)
     notes = []
     result = training.train_run(run, training.PPO(longer, training.EscapeEnv()), scenario,
                                 training.LearningRateSchedule(np.float32(1e-3), np.float32(2.0)), 3, resume=True,
-                                progress=False, log=notes.append)
+                                checkpoint_every=1, progress=False, log=notes.append)
     assert result["updates"] == 8 and "extending the run from 512 to 1,024 steps" in notes[0]
     assert json.loads((run / "run.json").read_text())["config"]["total_steps"] == 1024
     assert ckpt.read_meta(run / ckpt.FILENAME)[0]["run"]["config"]["total_steps"] == 1024

@@ -170,9 +170,9 @@ def test_robustness_follows_the_capture_radius(scenarios, tmp_path, capsys):
     from evade.environment.randomize import Domain
     from evade.experiments import robustness as rb
 
-    for r, sc in scenarios.items():
-        result = rb.robustness(load_agent(AGENT, sc), None, 4, seed=1, domain=Domain.nominal(sc))
-        assert result["summary"]["escapes"] == (4 if r == 30.0 else 0)
+    for r, sc in scenarios.items():  # 16 engagements, as the command below: one compiled block for both
+        result = rb.robustness(load_agent(AGENT, sc), None, 16, seed=1, domain=Domain.nominal(sc))
+        assert result["summary"]["escapes"] == (16 if r == 30.0 else 0)
     import csv
 
     for r in (30.0, 50.0):
