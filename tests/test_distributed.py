@@ -84,13 +84,17 @@ def test_local_backend_runs_units_in_order_and_their_local_form():
 def test_backend_errors_say_what_to_do(tmp_path, capsys, monkeypatch):
     assert main(["sweep", "ppo", "--only", "1", "--ray-address", "10.0.0.1:6379", "--out", str(tmp_path / "a")]) == 2
     assert "--ray-address 10.0.0.1:6379: needs --backend ray" in capsys.readouterr().err
+    assert main(["refine-sweep", "--agent", str(tmp_path), "--ray-address", "10.0.0.1:6379", "--out",
+                 str(tmp_path / "a")]) == 2
+    assert "--ray-address 10.0.0.1:6379: needs --backend ray" in capsys.readouterr().err
     nobody = f"127.0.0.1:{distributed._free_port()}"
     assert main(["robustness", "--agent", str(tmp_path), "--backend", "ray", "--ray-address", nobody]) == 2
     assert f"no Ray cluster answers at {nobody}" in capsys.readouterr().err
     real = distributed.importlib.util.find_spec
     monkeypatch.setattr(distributed.importlib.util, "find_spec",
                         lambda name, *a: None if name == "ray" else real(name, *a))
-    for argv in (["sweep", "ppo", "--only", "1"], ["robustness", "--agent", str(tmp_path)], ["reproduce"]):
+    for argv in (["sweep", "ppo", "--only", "1"], ["robustness", "--agent", str(tmp_path)], ["reproduce"],
+                 ["refine-sweep", "--agent", str(tmp_path)]):
         assert main(argv + ["--backend", "ray", "--out", str(tmp_path / "b")]) == 2
         assert "pip install 'evade[distributed]'" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
