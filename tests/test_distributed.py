@@ -138,6 +138,21 @@ def test_refine_sweep_setups_on_the_cluster_equal_the_local_ones(cluster, agent_
         assert tables[0] == tables[1] and tables[0], name
 
 
+def test_a_unit_that_raises_on_the_cluster_is_named_and_the_others_finish(cluster):
+    """A unit's own exception comes back as UnitError naming it and its message, after the other units
+    have run to their end (importable functions: the workers unpickle them by name)."""
+    import math
+
+    cluster.ready()
+    units = [Unit("good", json.dumps, {"obj": [1, 2]}), Unit("bad", math.sqrt, {"x": -1.0})]
+    done = []
+    with pytest.raises(distributed.UnitError) as exc:
+        distributed.RayBackend(cluster.address).run(units, on_done=lambda unit, result: done.append((unit.name, result)))
+    assert done == [("good", "[1, 2]")]
+    assert [name for name, _ in exc.value.failures] == ["bad"]
+    assert exc.value.failures[0][1].startswith("TypeError") and "keyword" in exc.value.failures[0][1]
+
+
 def _hold(started: str, release: str) -> None:
     """A task that keeps its node's CPU until the file `release` exists."""
     from pathlib import Path
