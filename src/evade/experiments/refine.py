@@ -470,9 +470,11 @@ def _run_setups(out: Path, base: RefineRequest, setups: list[dict], log, progres
             summaries[s["name"]] = summary
             done_evals += req.evaluations
             continue
+        # On a cluster a setup flies its candidates on the CPUs it reserves: --devices of them (default 1),
+        # not every core of a node that Ray may fill with other setups.
         unit = Unit(f"setup {s['name']}", refine_setup_task,
-                    {"setup_dir": str(d.resolve()), "request": req.to_dict(), "chunk": chunk, "devices": devices},
-                    gpu=True, fresh_process=True,
+                    {"setup_dir": str(d.resolve()), "request": req.to_dict(), "chunk": chunk, "devices": devices or 1},
+                    num_cpus=devices or 1, gpu=True, fresh_process=True,
                     local=lambda d=d, req=req, i=i: refine(d, req, chunk=chunk, devices=devices, log=log,
                                                            progress=progress, progress_prefix=f"[{i}/{n}] "))
         labels[unit.name] = (i, s, req)
