@@ -172,7 +172,7 @@ class Reproduce(Scenario, Out):
     out: str = field(default="results", metadata={"metavar": "DIR", "output": "dir"})
     """Output folder."""
     preset: str = "quick"
-    """smoke (<= 3 min), quick (<= 20 min) or paper (evade.experiments.reproduce.PRESETS)."""
+    """smoke (3-6 min), quick (<= 20 min) or paper (evade.experiments.reproduce.PRESETS)."""
     budgets: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
     """Budget overrides: [ppo], [comparison], [es], [optimum], [robustness] tables."""
     budget: list[str] = field(default_factory=list, metadata={"metavar": "KEY=VALUE"})
