@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Mutation testing of the modules whose numbers matter (docs/mutation.md; issue 18). Not part of CI.
+# Mutation testing of the modules whose numbers matter (docs/testing.md, "Mutation testing"; issue 18). Not part of CI.
 #
 # Sets up .venv with the test and mutation extras (mutmut, configured in pyproject.toml's
 # [tool.mutmut]), runs mutmut on the scope below, one mutant at a time (MUTMUT_CHILDREN, default 1),
@@ -24,7 +24,7 @@ SCOPE=(
     # physics: every function
     "evade.physics.*"
     # engagement: the dynamics and the objective (outcome: verdict, R_f, ranking) whole; of the
-    # simulator its termination and outcome (the scenario's calibration is left out: see docs/mutation.md)
+    # simulator its termination and outcome (the scenario's calibration is not yet in the scope: docs/testing.md)
     "evade.engagement.dynamics.*"
     "evade.engagement.outcome.*"
     "evade.engagement.simulate.x_termination__mutmut_*"
