@@ -16,6 +16,9 @@ cd "$(dirname "$0")/.."
 # MUTATION_NO_SETUP=1 skips the (idempotent) setup, e.g. while another job uses the same .venv.
 [ -n "${MUTATION_NO_SETUP:-}" ] || EXTRAS="test,mutation${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
 export OMP_NUM_THREADS=1
+# One XLA host device per core, as `import evade` asks for: mutmut's fork server imports jax before
+# evade, so evade leaves the device count alone and shard_batch would never split a batch.
+export XLA_FLAGS="${XLA_FLAGS:-} --xla_force_host_platform_device_count=$(nproc)"
 # A compile cache of its own, keyed by the HLO, so safe across mutants (a mutant's program differs).
 export EVADE_JAX_CACHE="${EVADE_JAX_CACHE:-${TMPDIR:-/tmp}/evade-mutation-jax}"
 CHILDREN="${MUTMUT_CHILDREN:-1}"
@@ -23,12 +26,12 @@ CHILDREN="${MUTMUT_CHILDREN:-1}"
 SCOPE=(
     # physics: every function
     "evade.physics.*"
-    # engagement: the dynamics and the objective (outcome: verdict, R_f, ranking) whole; of the
-    # simulator its termination and outcome (the scenario's calibration is not yet in the scope: docs/testing.md)
+    # engagement: the scenario's calibration, the dynamics, the objective (outcome: verdict, R_f,
+    # ranking) and the simulator (stepping, batching, termination, outcome), each whole
+    "evade.engagement.scenario.*"
     "evade.engagement.dynamics.*"
     "evade.engagement.outcome.*"
-    "evade.engagement.simulate.x_termination__mutmut_*"
-    "evade.engagement.simulate.x_outcome__mutmut_*"
+    "evade.engagement.simulate.*"
     # environment: the reward (R_f / margin, R_pe) and the observation
     "evade.environment.env.x__observation__mutmut_*"
     "evade.environment.env.x_observation__mutmut_*"
