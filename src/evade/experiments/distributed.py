@@ -257,6 +257,17 @@ def backend_or_local(backend: Backend | None) -> Backend:
     return LocalBackend() if backend is None else backend
 
 
+def run_resumable(backend: Backend, units: Sequence[Unit], error: type[Exception], **callbacks) -> None:
+    """backend.run(units, **callbacks), its failures raised as `error`: a failed unit's with the advice
+    that a rerun of the same command resumes (its checkpoints are kept), a backend's as it is."""
+    try:
+        backend.run(units, **callbacks)
+    except UnitError as err:
+        raise error(f"{err}; rerun the same command to resume") from err
+    except BackendError as err:
+        raise error(str(err)) from err
+
+
 def where() -> dict:
     """This process's host, pid and (in a Ray task) Ray node id: where an attempt of a unit ran."""
     out = {"host": socket.gethostname(), "pid": os.getpid()}

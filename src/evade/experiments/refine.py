@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from evade.engagement.config import MAX_SEED
-from evade.experiments.distributed import BackendError, LocalBackend, Unit, UnitError, backend_or_local, where
+from evade.experiments.distributed import LocalBackend, Unit, backend_or_local, run_resumable, where
 from evade.experiments.metrics import MetricsLog
 from evade.experiments.paper import paper_tables
 from evade.experiments.progress import Progress
@@ -493,12 +493,7 @@ def _run_setups(out: Path, base: RefineRequest, setups: list[dict], log, progres
             log(f"[{i}/{n}] {s['name']}: done, {summary['successes']} successes in {summary['wall_s']:.0f} s "
                 f"({done_evals:,}/{total:,} of the sweep done)")
 
-    try:
-        backend.run(units, log=log, on_start=started, on_done=finished)
-    except UnitError as err:
-        raise RefineError(f"{err}; rerun the same command to resume") from err
-    except BackendError as err:
-        raise RefineError(str(err)) from err
+    run_resumable(backend, units, RefineError, log=log, on_start=started, on_done=finished)
     return [dict(s, summary=summaries[s["name"]], dir=str(out / "setups" / s["name"])) for s in setups]
 
 

@@ -45,7 +45,7 @@ from typing import Callable
 
 import numpy as np
 
-from evade.experiments.distributed import Backend, BackendError, Unit, UnitError, backend_or_local, where
+from evade.experiments.distributed import Backend, Unit, backend_or_local, run_resumable, where
 from evade.experiments.paper import paper_tables
 from evade.experiments.tables import atomic_write, write_table
 
@@ -289,12 +289,7 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
             if not (gdir / "spec.json").exists():
                 atomic_write(gdir / "spec.json", json.dumps(spec, indent=1) + "\n")
             units.append(unit)
-    try:
-        backend.run(units, log=log, on_start=started, on_done=finished)
-    except UnitError as err:
-        raise SweepError(f"{err}; rerun the same command to resume") from err
-    except BackendError as err:
-        raise SweepError(str(err)) from err
+    run_resumable(backend, units, SweepError, log=log, on_start=started, on_done=finished)
     groups = {}
     for arch in archs:
         done = out / "groups" / arch_name(arch) / "done.json"
