@@ -171,9 +171,9 @@ PRESETS: dict[str, Budgets] = {
         robustness=RobustnessBudget(steps=3_500_000, num_envs=64, samples=1024, grid=(11, 13)),
     ),
 }
-"""Budgets of each preset. smoke: 3-6 minutes on a 2-core machine, the other core idle or busy (the tests
-run it); quick (the default): at most 20 minutes on a 2-core machine, PPO escaping; paper: Tables 1-3, 5 and 6 in full. es.setups lists
-Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
+"""Budgets of each preset. smoke: 3-6 minutes on a 2-core machine, the other core idle or busy (the
+tests run it); quick (the default): at most 20 minutes on a 2-core machine, PPO escaping; paper:
+Tables 1-3, 5 and 6 in full. es.setups lists Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
 sigma. optimum: the paper preset's are OptimizeConfig's defaults, the others a coarser grid and fewer
 starts, so their optimum is a lower bound on the true one."""
 
