@@ -173,8 +173,8 @@ PRESETS: dict[str, Budgets] = {
 }
 """Budgets of each preset. smoke: 3-6 minutes on a 2-core machine, the other core idle or busy (the
 tests run it); quick (the default): at most 20 minutes on a 2-core machine, PPO escaping; paper:
-Tables 1-3, 5 and 6 in full. es.setups lists Table 6 setups to run (all 12 for paper); when empty, one refinement with generations, candidates and
-sigma. optimum: the paper preset's are OptimizeConfig's defaults, the others a coarser grid and fewer
+Tables 1-3, 5 and 6 in full. es.setups lists Table 6 setups to run (all 12 for paper); when empty,
+one refinement with generations, candidates and sigma. optimum: the paper preset's are OptimizeConfig's defaults, the others a coarser grid and fewer
 starts, so their optimum is a lower bound on the true one."""
 
 
