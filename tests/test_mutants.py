@@ -445,3 +445,105 @@ def test_the_efv_command_is_rate_limited_then_range_limited_on_both_sides():
     np.testing.assert_allclose(np.degrees(np.asarray(got)), [16.0, -90.0], rtol=1e-14)
     got = dyn.limit_efv_command(p, jnp.asarray(rad([-3.0, 10.0])), jnp.asarray(rad([-2.0, 0.5])))
     np.testing.assert_allclose(np.degrees(np.asarray(got)), [-4.0, 10.5], rtol=1e-14)
+
+
+# --- The refusal of a non-physical calibration (evade.engagement.scenario._check_physical) ---------
+
+
+@pytest.fixture(scope="module")
+def calibrated_unknowns():
+    """The default config, its uncalibrated params and targets, and its solved unknowns
+    x = (theta_launch, S_E, T_P, S_P, eps0, heading offset), rebuilt from the calibration's report."""
+    from evade.engagement import scenario as sc
+    from evade.engagement.config import ScenarioConfig
+
+    cfg = ScenarioConfig()
+    cal = sc.calibrate(cfg)[2]
+    x = jnp.array([math.radians(cal.theta_launch_deg), cal.efv_area_m2, cal.pfv_thrust_n, cal.pfv_area_m2,
+                   math.radians(cal.eps0_deg), math.radians(cal.heading_offset_deg)])
+    return cfg, x, sc._uncalibrated_params(cfg), sc._targets(cfg)
+
+
+_NO_PHYSICAL_SOLUTION = "the calibration has no physical solution for this config: "
+
+
+def _refusal(cfg, x, base, targets):
+    """_check_physical's CalibrationError message for x, or None when it accepts x."""
+    from evade.engagement import scenario as sc
+
+    try:
+        sc._check_physical(cfg, x, base, targets)
+    except sc.CalibrationError as e:
+        return str(e)
+    return None
+
+
+def _s_e_problem(cfg, s_e):
+    return (f"EFV reference area S_E = {s_e:.4g} m^2 (the lift coefficient at initial.efv_alpha_deg = "
+            f"{cfg.initial.efv_alpha_deg} deg must be positive)")
+
+
+def test_a_positive_efv_area_is_required_and_named(calibrated_unknowns):
+    """The rule S_E > 0 (x[1]): S_E = 0 and S_E = -0.25 m^2 are refused, the message naming S_E with
+    its own value (.4g) and nothing else; S_E = 0.5 m^2 (positive, below 1) and the calibrated S_E are
+    accepted. Kills _check_physical mutants 3 (tests T_P, x[2], instead), 5 (S_E > 1), 8 (prints T_P's
+    value as S_E's)."""
+    cfg, x, base, targets = calibrated_unknowns
+    assert _refusal(cfg, x, base, targets) is None
+    for s_e in (0.0, -0.25):
+        assert _refusal(cfg, x.at[1].set(s_e), base, targets) == _NO_PHYSICAL_SOLUTION + _s_e_problem(cfg, s_e)
+    assert _refusal(cfg, x.at[1].set(0.5), base, targets) is None
+
+
+def test_a_positive_pfv_area_is_required_and_named(calibrated_unknowns):
+    """The rule S_P > 0 (x[3]): S_P = 0 and S_P = -0.125 m^2 are refused with a CalibrationError that
+    names S_P and its value (.4g); S_P = 0.5 m^2 passes, and so does a negative eps0 (x[4], the next
+    unknown) that leaves the EFV airborne, with a physical S_P. Kills _check_physical mutants 10
+    (tests eps0, x[4], instead), 13 (appends None: a TypeError, not the message) and 14 (float(None):
+    a TypeError)."""
+    cfg, x, base, targets = calibrated_unknowns
+    for s_p in (0.0, -0.125):
+        assert _refusal(cfg, x.at[3].set(s_p), base, targets) == (
+            _NO_PHYSICAL_SOLUTION + f"PFV reference area S_P = {s_p:.4g} m^2")
+    assert _refusal(cfg, x.at[3].set(0.5), base, targets) is None
+    # eps0 < 0 with the EFV still airborne: sin eps0 = -h_P / (2 d) puts it about h_P / 2 = 130 m up
+    eps0 = -math.asin(targets.pfv_altitude_m / (2.0 * targets.distance_m))
+    assert _refusal(cfg, x.at[4].set(eps0), base, targets) is None
+
+
+def test_pfv_thrust_may_be_zero_but_not_negative(calibrated_unknowns):
+    """The rule T_P >= 0 (x[2]): T_P = -100 N is refused, the message naming T_P and its value; T_P = 0
+    and T_P = 0.5 N (no thrust, or less than 1 N) are accepted, as is a physical T_P with S_P = 0.5 m^2
+    (below 1). Kills _check_physical mutants 17 (tests S_P, x[3], instead) and 19 (T_P >= 1)."""
+    cfg, x, base, targets = calibrated_unknowns
+    t_p = -100.0
+    assert _refusal(cfg, x.at[2].set(t_p), base, targets) == _NO_PHYSICAL_SOLUTION + (
+        f"PFV thrust T_P = {t_p:.4g} N (initial.pfv_accel_mps2 is more than thrust can give)")
+    for ok in (0.0, 0.5):
+        assert _refusal(cfg, x.at[2].set(ok), base, targets) is None
+
+
+def test_the_efv_must_start_above_the_ground_not_on_it(calibrated_unknowns):
+    """The rule h_E > 0: the EFV starts at r_P + d (cos eps0 x_L + sin eps0 y_L), with r_P = (Re + h_P)
+    y_L; eps0 = -90 deg puts it d straight below the PFV, at h_E = h_P - d. With d = h_P (260 m) it is
+    on the ground, h_E = 0, refused as "0 m"; with the config's d = 2000 m, h_E = 260 - 2000 = -1740 m.
+    Kills _check_physical mutant 42 (h_E >= 0 accepts the EFV on the ground)."""
+    cfg, x, base, targets = calibrated_unknowns
+    down = x.at[4].set(-math.pi / 2)
+    on_ground = targets._replace(distance_m=targets.pfv_altitude_m)
+    assert _refusal(cfg, down, base, on_ground) == (
+        _NO_PHYSICAL_SOLUTION + f"EFV initial altitude {0.0:.4g} m (below the ground)")
+    h_e = targets.pfv_altitude_m - targets.distance_m
+    assert _refusal(cfg, down, base, targets) == (
+        _NO_PHYSICAL_SOLUTION + f"EFV initial altitude {h_e:.4g} m (below the ground)")
+
+
+def test_every_problem_is_named_in_order(calibrated_unknowns):
+    """All four problems at once: the message lists S_E, S_P, T_P, then the altitude, joined by "; "."""
+    cfg, x, base, targets = calibrated_unknowns
+    bad = x.at[1].set(-1.0).at[3].set(-2.0).at[2].set(-3.0).at[4].set(-math.pi / 2)
+    h_e = targets.pfv_altitude_m - targets.distance_m
+    assert _refusal(cfg, bad, base, targets) == _NO_PHYSICAL_SOLUTION + "; ".join([
+        _s_e_problem(cfg, -1.0), f"PFV reference area S_P = {-2.0:.4g} m^2",
+        f"PFV thrust T_P = {-3.0:.4g} N (initial.pfv_accel_mps2 is more than thrust can give)",
+        f"EFV initial altitude {h_e:.4g} m (below the ground)"])
