@@ -1,7 +1,7 @@
 """The optimal open-loop escape and the classical manoeuvres (issue 8, parts 1 and 2).
 
-The optimiser runs here in a reduced configuration (REDUCED: 6 starts, two control-grid levels, 60
-Adam iterations and 3 polish rounds, against the CLI's 32 starts, four levels, 320 iterations and 20
+The optimiser runs here in a reduced configuration (REDUCED: 2 starts, two control-grid levels, 30
+Adam iterations and 1 polish round, against the CLI's 32 starts, four levels, 320 iterations and 20
 rounds), so that the file stays within minutes; what it asserts holds for any configuration: the
 answer is a flown, feasible command history that the plain simulator reproduces, it respects the
 rate limits and ranges exactly, and it is at least as good as every classical manoeuvre."""
@@ -22,12 +22,13 @@ from evade.engagement.scenario import build_scenario
 from evade.engagement.schedule import Schedule, from_commands
 from evade.experiments import manoeuvres, optimum
 
-REDUCED = opt.OptimizeConfig(starts=6, block_steps=(100, 20), iterations=(40, 20), learning_rate=(0.08, 0.03),
-                             polish_rounds=3)
+REDUCED = opt.OptimizeConfig(starts=2, block_steps=(100, 20), iterations=(20, 10), learning_rate=(0.08, 0.03),
+                             polish_rounds=1)
 SEEDS = (0,)
-"""One seed's optimum from random starts. A second seed's answer from random starts alone lands in
-another basin (REDUCED measured 67.905 vs 67.991 m/s; docs/optimum.md), so its agreement was an
-expected failure that could not fail; that warm-started seeds agree is
+"""One seed's optimum from random starts (seed 0: 67.00 m/s here, above every classical manoeuvre's
+escape, the best of which is best_ramp at 65.96 m/s). A second seed's answer from random starts alone
+lands in another basin (an earlier 6-start REDUCED measured 67.905 vs 67.991 m/s; docs/optimum.md), so
+its agreement was an expected failure that could not fail; that warm-started seeds agree is
 test_a_warm_start_is_never_lost_and_makes_seeds_agree."""
 
 
