@@ -100,9 +100,15 @@ def read_meta(path: str | Path) -> tuple[dict, dict]:
     return meta, state
 
 
+def _shape_dtype(x) -> tuple[tuple[int, ...], np.dtype]:
+    """The shape and dtype of an array, a number or an abstract array (jax.ShapeDtypeStruct)."""
+    return np.shape(x), np.dtype(x.dtype) if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
 def restore(path: str | Path, template: Any) -> tuple[Any, dict]:
-    """Load into the structure of `template` (a tree of the same shapes); raise CheckpointError on any
-    mismatch of structure, shape or dtype."""
+    """Load into the structure of `template` (a tree of the same shapes: arrays, or abstract arrays
+    such as `jax.eval_shape` gives); raise CheckpointError on any mismatch of structure, shape or
+    dtype."""
     meta, state = read_meta(path)
     target = flax.serialization.to_state_dict(jax.device_get(template))
     t_leaves, t_def = jax.tree_util.tree_flatten(target)
@@ -114,9 +120,9 @@ def restore(path: str | Path, template: Any) -> tuple[Any, dict]:
         raise CheckpointError(f"{path} holds a different structure than this run expects "
                               f"(another algorithm, architecture or config)")
     for a, b in zip(s_leaves, t_leaves):
-        if np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype:
-            raise CheckpointError(f"{path}: an array has shape {np.shape(a)} {np.asarray(a).dtype}, "
-                                  f"expected {np.shape(b)} {np.asarray(b).dtype} (architecture or config differs)")
+        if _shape_dtype(a) != _shape_dtype(b):
+            raise CheckpointError(f"{path}: an array has shape {np.shape(a)} {_shape_dtype(a)[1]}, "
+                                  f"expected {np.shape(b)} {_shape_dtype(b)[1]} (architecture or config differs)")
     return flax.serialization.from_state_dict(jax.device_get(template), state), meta
 
 

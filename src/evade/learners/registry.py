@@ -112,7 +112,8 @@ def load_agent(path: str | Path, scenario: Scenario | None = None) -> Agent:
     learner_cls = LEARNERS[algo][0]
     learner = learner_cls(config, env)
     schedule = LearningRateSchedule(jnp.float32(lr0), jnp.float32(k))
-    template = jax.jit(learner.init)(jax.random.PRNGKey(seed), env.default_params(trained), schedule)
+    # The state's shapes and dtypes only: nothing is compiled or run to read a checkpoint.
+    template = jax.eval_shape(learner.init, jax.random.PRNGKey(seed), env.default_params(trained), schedule)
     ts, meta = ckpt.restore(path, template)
     if domain is not None:  # the agent flies the scenario's engagement unless asked otherwise
         learner = learner_cls(config, EscapeEnv())
