@@ -152,7 +152,10 @@ def _run_worker(gdir: Path, progress: bool, stall_timeout_s: float, log, max_res
         proc = subprocess.Popen(cmd)
         while proc.poll() is None:
             try:
-                time.sleep(2.0)
+                proc.wait(timeout=2.0)  # returns as soon as the worker exits: the loop ends, then `else`
+                continue
+            except subprocess.TimeoutExpired:
+                pass
             except KeyboardInterrupt:  # the worker got Ctrl-C too: let it save its checkpoint first
                 try:
                     proc.wait(timeout=120)
