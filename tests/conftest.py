@@ -22,7 +22,7 @@ SMOKE = ["reproduce", "--preset", "smoke"]
 
 SLOWEST_FIRST = ("test_reproduce.py", "test_optimum.py", "test_sweep.py", "test_offpolicy.py", "test_es.py",
                  "test_distributed.py", "test_robustness.py", "test_fuzz.py", "test_environment.py",
-                 "test_objective.py", "test_metrics.py", "test_hardening.py")
+                 "test_escapability.py", "test_objective.py", "test_metrics.py", "test_hardening.py")
 """Test files by measured wall time, longest first (docs/testing.md). scripts/test.sh hands whole files
 to two pytest-xdist workers in collection order (`--dist loadfile --no-loadscope-reorder`): longest
 first, the two workers finish close together."""

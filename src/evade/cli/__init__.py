@@ -450,6 +450,32 @@ def cmd_optimize(args) -> int:
     return 0
 
 
+def cmd_escapability(args) -> int:
+    """`evade escapability`: the best open-loop escape of every engagement of a robustness sample
+    (docs/robustness.md)."""
+    from evade.experiments.escapability import EscapabilityConfig, EscapabilityError, escapability
+
+    if args.samples < 1:
+        raise UsageError(f"--samples {args.samples} must be >= 1")
+    config = _build(EscapabilityConfig, args, seed=0)  # --seed is the sample's; the random starts' stays 0
+    scenario = _load_scenario(args.scenario)
+    warm = [_load_schedule(path, scenario) for path in args.warm_start]
+    _log(f"evade escapability: {args.samples} engagements (seed {args.seed}), {len(warm)} warm start(s) -> {args.out}")
+    try:
+        result = escapability(scenario, Path(args.out), args.samples, args.seed, config=config, warm_starts=warm,
+                              log=_log)
+    except EscapabilityError as err:
+        raise UsageError(str(err)) from err
+    for p in result["paths"]:
+        _log(f"wrote {p}")
+    keys = ("engagements", "escapable", "escapable_rate", "optimal_residual_velocity_mean_mps")
+    if args.json:
+        _print_json({**{k: result["summary"][k] for k in keys}, "out": args.out})
+    else:
+        _print_outcome(result["summary"], False, "escapability (best open-loop escape per engagement)")
+    return 0
+
+
 def cmd_export(args) -> int:
     """`evade export`: a trained agent's actor alone, as ONNX or .npz."""
     from evade.learners.registry import load_agent
@@ -485,6 +511,7 @@ GROUPS = {"train": "train a learner", "sweep": "train a grid of configurations"}
 
 def commands() -> tuple[Command, ...]:
     from evade.engagement.optimize import OptimizeConfig
+    from evade.experiments.escapability import EscapabilityConfig
     from evade.experiments.refine import RefineRequest
     from evade.learners.ddpg import DDPGConfig
     from evade.learners.ppo import PPOConfig
@@ -514,6 +541,9 @@ def commands() -> tuple[Command, ...]:
                 (opt.Optimize, OptimizeConfig)),
         Command(("robustness",), "a trained policy over a Monte Carlo sample of engagements, or a range x aspect "
                                  "grid (docs/robustness.md)", cmd_robustness, (opt.Robustness, opt.Backend)),
+        Command(("escapability",), "the best open-loop escape of every engagement of a robustness sample: which "
+                                   "can be escaped, and how fast (docs/robustness.md)", cmd_escapability,
+                (opt.Escapability, EscapabilityConfig), frozenset({"polish_rounds"})),
         Command(("export",), "write a trained agent's actor alone, as ONNX or NumPy .npz", cmd_export, (opt.Export,)),
     )
 

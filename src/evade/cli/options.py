@@ -212,6 +212,19 @@ class Robustness(Json):
 
 
 @dataclass(kw_only=True)
+class Escapability(Scenario, Json):
+    samples: int = field(default=rb.DEFAULT_SAMPLES, metadata={"metavar": "N"})
+    """Engagements: the ones `evade robustness --samples N --seed S` flies."""
+    seed: int = field(default=rb.DEFAULT_SEED, metadata={"range": (0, MAX_SEED)})
+    """Seed of the sample (as `evade robustness --seed`)."""
+    warm_start: list[str] = field(default_factory=list, metadata={"metavar": "FILE.json"})
+    """Seed a start of every engagement with this schedule's per-step rates (e.g. the nominal optimum,
+    docs/results/optimum/optimum_schedule.json); repeatable."""
+    out: str = field(default="escapability", metadata={"metavar": "DIR", "output": "dir"})
+    """Output folder; rerun the same command to resume, or to reuse its result."""
+
+
+@dataclass(kw_only=True)
 class Export(AgentPath):
     format: str = field(default="onnx", metadata={"choices": "evade.experiments.export.FORMATS"})
     """The actor's file format."""

@@ -238,6 +238,27 @@ def fly_rates_batch(params, initial, rates, segment_steps: int) -> Flight:
     return jax.vmap(lambda r: fly_rates(params, initial, r, segment_steps))(rates)
 
 
+@partial(jax.jit, static_argnames=("segment_steps",))
+def loss_and_grad_rows(params, per_row: dict, initial, problem: Problem, rates, multipliers, segment_steps: int):
+    """`loss_and_grad` with an engagement of its own per row: row i flies
+    `params._replace(**{k: v[i] for k, v in per_row.items()})` from initial[i] (e.g. engagements
+    drawn from a domain, each repeated once per start). The fields that differ are per_row's; the
+    others stay shared scalars, which XLA keeps out of the batch (about 4x faster than batching
+    every field, measured)."""
+
+    def one(row, s0, r, lam):
+        f = fly_rates(params._replace(**row), s0, r, segment_steps)
+        return augmented_lagrangian(problem, f, lam), f
+
+    return jax.vmap(jax.grad(one, argnums=2, has_aux=True))(per_row, initial, rates, multipliers)
+
+
+@partial(jax.jit, static_argnames=("segment_steps",))
+def fly_rates_rows(params, per_row: dict, initial, rates, segment_steps: int) -> Flight:
+    """`fly_rates` with an engagement of its own per row (as `loss_and_grad_rows`)."""
+    return jax.vmap(lambda row, s0, r: fly_rates(params._replace(**row), s0, r, segment_steps))(per_row, initial, rates)
+
+
 def random_starts(key, starts: int, horizon_steps: int):
     """Random per-step rates (B, N, 2): alpha in three phases of random constant rate (half of them
     at the limit: a bang-bang guess, the shape optimal control theory expects of a rate-limited
@@ -289,7 +310,7 @@ class Result(NamedTuple):
     wall_s: float
 
 
-class _Best:
+class Best:
     """Each start's best feasible point so far (numpy)."""
 
     def __init__(self, b: int, n: int):
@@ -346,7 +367,7 @@ def optimize(params: EngagementParams, initial: EngagementState, config: Optimiz
     problem = problem_of(params, config)
     n, b = config.horizon_steps, config.starts
     full = random_starts(jax.random.PRNGKey(config.seed), b, n)
-    best = _Best(b, n)
+    best = Best(b, n)
     if warm_starts is not None and len(warm_starts):
         warm = jnp.asarray(np.asarray(warm_starts, float))
         if warm.ndim != 3 or warm.shape[1:] != (n, 2) or warm.shape[0] > b:
@@ -355,9 +376,26 @@ def optimize(params: EngagementParams, initial: EngagementState, config: Optimiz
         ok = best.update(problem, warm, fly_rates_batch(params, initial, warm, segment_steps=config.segment_steps))
         if log:
             log(f"  {warm.shape[0]} warm start(s), {int(ok.sum())} feasible: best {best.top:.4f} m/s")
+    history = descend(partial(loss_and_grad, params, initial, problem, segment_steps=config.segment_steps),
+                      problem, full, best, config, log)
+    if not np.isfinite(best.v).any():
+        raise OptimizeError("no start found a feasible escape; raise --starts or --iterations")
+    polish(params, initial, problem, config, best, history, log)
+    i = int(np.argmax(best.v))
+    return Result(best.rates[i], best.flight[i], i, np.where(np.isfinite(best.v), best.v, np.nan),
+                  np.array([np.nan if f is None else f["evasion_distance_m"] for f in best.flight]), best.rates,
+                  history, time.perf_counter() - t0)
+
+
+def descend(grad_fn: Callable, problem: Problem, full, best: Best, config: OptimizeConfig,
+            log: Callable[[str], None] | None = None) -> list:
+    """The coarse-to-fine projected Adam with the augmented Lagrangian's dual updates, from the starts
+    `full` (B, N, 2): `grad_fn(rates, multipliers)` gives the Lagrangian's gradient and each row's
+    Flight (`loss_and_grad` of one engagement, or `loss_and_grad_rows`). Every iterate is offered to
+    `best`; returns the history (per iteration: stage, iteration, best feasible v, feasible rows)."""
+    b = full.shape[0]
     lam = jnp.tile(jnp.asarray([config.initial_multiplier, 0.0]), (b, 1))
     history = []
-    grad_fn = partial(loss_and_grad, params, initial, problem, segment_steps=config.segment_steps)
     for level, (block, iters, lr0) in enumerate(zip(config.block_steps, config.iterations, config.learning_rate)):
         z = _to_blocks(full, block)
         m, v = jnp.zeros_like(z), jnp.zeros_like(z)
@@ -376,13 +414,7 @@ def optimize(params: EngagementParams, initial: EngagementState, config: Optimiz
             lr = lr0 * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * it / max(iters, 1))))
             z, m, v = _adam_step(z, m, v, grad, jnp.asarray(it + 1.0), jnp.asarray(lr), block=block)
         full = _from_blocks(z, block)
-    if not np.isfinite(best.v).any():
-        raise OptimizeError("no start found a feasible escape; raise --starts or --iterations")
-    polish(params, initial, problem, config, best, history, log)
-    i = int(np.argmax(best.v))
-    return Result(best.rates[i], best.flight[i], i, np.where(np.isfinite(best.v), best.v, np.nan),
-                  np.array([np.nan if f is None else f["evasion_distance_m"] for f in best.flight]), best.rates,
-                  history, time.perf_counter() - t0)
+    return history
 
 
 POLISH_STEPS = np.concatenate([[0.0], np.geomspace(1e-4, 0.5, 15)])
@@ -415,7 +447,7 @@ def _directions(rates, gv, gd, d, target_m, segment_steps: int):
     return jax.vmap(one)(rates, gv, gd, d)
 
 
-def polish(params, initial, problem: Problem, config: OptimizeConfig, best: _Best, history: list,
+def polish(params, initial, problem: Problem, config: OptimizeConfig, best: Best, history: list,
            log: Callable[[str], None] | None = None) -> None:
     """Refine the best starts' per-step rates in place: gradient projection on the distance
     constraint's tangent with a line search flown as one batch (every step length of POLISH_STEPS

@@ -1,0 +1,344 @@
+"""The per-engagement reference of a robustness sample (issue 15, part 1; docs/robustness.md): for each
+engagement that `evade robustness --samples N --seed S` flies (the same draws, bit for bit), the best
+open-loop escape the optimiser finds, that is whether it can be escaped at all and the largest
+residual velocity with the evasion distance above the capture radius.
+
+Every engagement gets `config.starts` starts: the full pull-up from t_0 (alpha at the full rate to its
+limit, heel held: the manoeuvre an engineer would try first), then each `--warm-start` schedule's
+per-step rates (e.g. the nominal engagement's best known optimum), then random starts
+(`optimize.random_starts`, seed `config.seed`, a key per engagement). The starts of a block of
+engagements are flown and differentiated as one batch, each row in its own engagement
+(`optimize.loss_and_grad_rows`), by the nominal optimiser's coarse-to-fine projected Adam with the
+augmented Lagrangian (`optimize.descend`; no polish). The answer of an engagement is the best
+feasible iterate of its starts, written as a per-step schedule and re-flown by the plain simulator in
+that engagement, whose numbers are the ones reported (`EscapabilityError` if the two flights
+disagree). So an engagement called escapable comes with a flown escape; one called not escapable is
+one that no start escaped, a lower bound like every local method's: `largest_evasion_distance_m` is
+the largest evasion distance of any flight the search made (ended, not crashed).
+
+Blocks of `BLOCK_ENGAGEMENTS` engagements are written as they finish (blocks/*.json) and reused when
+the same command is run again with the same --out; a different request is refused.
+
+Outputs: `escapability.csv` (per engagement: what was drawn, `escapable`, the largest evasion distance,
+the optimum's outcome and its schedule file under schedules/), `escapability_summary.{csv,md}` and
+`escapability.json` (the request and the summary).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evade.engagement import optimize as opt
+from evade.engagement import schedule as sched
+from evade.engagement import simulate as sim
+from evade.engagement.scenario import Scenario
+from evade.engagement.schedule import Schedule, from_commands
+from evade.environment import randomize
+from evade.environment.randomize import Domain
+from evade.experiments import robustness as rb
+from evade.experiments.tables import write_table
+from evade.files import atomic_write, write_json
+
+@dataclass(frozen=True)
+class EscapabilityConfig(opt.OptimizeConfig):
+    """The study's settings: OptimizeConfig's, with defaults chosen to fit 256 engagements in 15
+    minutes on a 2-core machine (4 starts x 20 gradients per engagement; 20 + 10 iterations took
+    about 19 minutes, measured; the cost measured is in docs/robustness.md). `seed` seeds the random
+    starts."""
+
+    starts: int = 4
+    """Starts per engagement: the full pull-up, the warm starts, then random ones."""
+    horizon_steps: int = 2400
+    """Steps flown per engagement (24 s): the sample's longest ranges escape later than the nominal
+    engagement's 18 s; an iterate still open at the horizon counts as infeasible."""
+    block_steps: tuple[int, ...] = (100, 25)
+    """The coarse-to-fine control grid: rates are held over blocks of this many steps, level by level."""
+    iterations: tuple[int, ...] = (12, 6)
+    """Adam iterations per level."""
+    learning_rate: tuple[float, ...] = (0.08, 0.04)
+    """Adam's step per level, cosine-decayed to a tenth within each level."""
+    polish_rounds: int = 0
+    """The study has no polish (it must be 0)."""
+    block_engagements: int = 64
+    """Engagements optimised together (x starts = the rows of one compiled gradient), one file each."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.polish_rounds != 0:
+            raise ValueError(f"polish_rounds = {self.polish_rounds}: the escapability study has no polish (0)")
+        b = self.block_engagements
+        if not isinstance(b, int) or isinstance(b, bool) or b < 1:
+            raise ValueError(f"block_engagements = {b!r} must be an integer >= 1")
+
+
+CONFIG = EscapabilityConfig()
+AGREEMENT_TOL = 1e-6
+"""Largest accepted difference (m, m/s) between the optimiser's flight of an answer and the plain
+simulator's flight of its written schedule (as evade.experiments.optimum)."""
+COLUMNS = rb.DRAWN_COLUMNS + ("escapable", "largest_evasion_distance_m", "optimal_residual_velocity_mps",
+                              "optimal_evasion_distance_m", "optimal_time_s", "optimal_steps", "schedule")
+
+
+class EscapabilityError(ValueError):
+    """The study cannot run as asked (a bad sample size, a different study in --out, a bad warm start),
+    or the plain simulator does not reproduce an answer."""
+
+
+def _rows(tree, starts: int):
+    """Each engagement's leaves repeated once per start (engagement-major)."""
+    return jax.tree_util.tree_map(lambda x: jnp.repeat(x, starts, axis=0), tree)
+
+
+def full_pull_rates(horizon_steps: int) -> np.ndarray:
+    """Alpha at the full rate from t_0 (the range clip holds it at its limit), heel held."""
+    rates = np.zeros((horizon_steps, 2))
+    rates[:, 0] = 1.0
+    return rates
+
+
+def schedule_rates(scenario: Scenario, schedule: Schedule, horizon_steps: int) -> np.ndarray:
+    """A schedule's per-step rates in the scenario's engagement (its flight's commands, as
+    `optimum.warm_start_rates`); they are applied unchanged to every engagement of the sample."""
+    from evade.experiments.optimum import warm_start_rates
+
+    return warm_start_rates(scenario, sim.fly(scenario, schedule), horizon_steps)
+
+
+def engagements(scenario: Scenario, domain: Domain, samples: int, seed: int, lo: int, hi: int):
+    """Engagements lo..hi-1 of the robustness sample, as `evade robustness` flies them: (drawn
+    columns, the scenario's EngagementParams, the fields each engagement's pursuer changes in them
+    (`randomize.apply_episode`: per engagement, a leading axis), initial EngagementStates)."""
+    env, params = rb.environment(domain, scenario)
+    # drawn in the robustness study's own blocks: a batch's size changes its draws in the last bits
+    parts = [rb.sample(env, params, samples, seed, a, b) for a, b in rb.blocks(samples) if a < hi and b > lo]
+    first = max(a for a, _ in rb.blocks(samples) if a <= lo)
+    batch = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[lo - first:hi - first], *parts)
+    base = params.engagement
+    eng = jax.vmap(lambda d: randomize.apply_episode(base, d, params.episode, domain.lagged))(batch.states.episode)
+    per_row = {}
+    for name in base._fields:
+        mine, theirs = getattr(base, name), getattr(eng, name)
+        if theirs is None or mine is None:
+            if theirs is not None:
+                per_row[name] = theirs
+        elif not jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), mine, theirs)):
+            per_row[name] = theirs
+    return rb.drawn(params, batch, lo), base, per_row, batch.states.engagement
+
+
+@partial(jax.jit, static_argnames=("n",))
+def _command_histories(params, per_row, initial, rates, n: int):
+    """Each row's commands (n, 2) under its rates, in its own engagement."""
+    return jax.vmap(lambda row, s0, r: opt.command_history(params._replace(**row), s0, r[:n]))(per_row, initial, rates)
+
+
+def optimise_block(scenario: Scenario, domain: Domain, samples: int, seed: int, lo: int, hi: int,
+                   config: EscapabilityConfig = CONFIG, warm: np.ndarray | None = None,
+                   log: Callable[[str], None] | None = None) -> dict:
+    """Engagements lo..hi-1: their drawn columns, the largest evasion distance found, and for each
+    escapable one the optimum as the plain simulator flies it (with its Schedule). A block shorter
+    than config.block_engagements is padded with copies of its last engagement, so that every block
+    runs the same compiled programs."""
+    drawn, base, per_row, initial = engagements(scenario, domain, samples, seed, lo, hi)
+    real, e = hi - lo, config.block_engagements
+    pad = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], e - real, axis=0)])  # noqa: E731
+    per_row, initial = jax.tree_util.tree_map(pad, (per_row, initial))
+    s, n = config.starts, config.horizon_steps
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(config.seed), i))(jnp.arange(lo, lo + e))
+    full = np.array(jax.vmap(lambda k: opt.random_starts(k, s, n))(keys))  # (e, s, n, 2)
+    fixed = [full_pull_rates(n)] + ([] if warm is None else list(warm))
+    for j, rates in enumerate(fixed[:s]):
+        full[:, j] = rates
+    full = jnp.asarray(full.reshape(e * s, n, 2))
+    p_rows, s0_rows = _rows(per_row, s), _rows(initial, s)
+    problem = opt.problem_of(base, config)
+    best = opt.Best(e * s, n)
+    d_max = np.full(e * s, -np.inf)
+
+    def offer_distance(f):
+        f = jax.device_get(f)
+        valid = np.asarray(f.ended) & ~np.asarray(f.crashed)
+        np.maximum(d_max, np.where(valid, np.asarray(f.evasion_distance_m), -np.inf), out=d_max)
+
+    first = opt.fly_rates_rows(base, p_rows, s0_rows, full, segment_steps=config.segment_steps)
+    best.update(problem, full, first)  # the starts as they are: a warm start is never lost
+    offer_distance(first)
+
+    def grad_fn(rates, lam):
+        g, f = opt.loss_and_grad_rows(base, p_rows, s0_rows, problem, rates, lam, segment_steps=config.segment_steps)
+        offer_distance(f)
+        return g, f
+
+    opt.descend(grad_fn, problem, full, best, config, log)
+    v = best.v.reshape(e, s)[:real]
+    top = np.argmax(v, axis=1)
+    escapable = np.isfinite(v.max(axis=1))
+    out = {**{k: np.asarray(x) for k, x in drawn.items()}, "escapable": escapable,
+           "largest_evasion_distance_m": d_max.reshape(e, s)[:real].max(axis=1)}
+    # every engagement of the block (the padding too) through the same shapes: one compile per study
+    rows = np.pad(np.arange(real) * s + top, (0, e - real), mode="edge")
+    steps = np.array([best.flight[r]["steps"] if ok else 0 for r, ok in zip(rows, escapable)])
+    cmds = np.asarray(_command_histories(base, *jax.tree_util.tree_map(lambda x: x[rows], (p_rows, s0_rows)),
+                                         jnp.asarray(best.rates[rows]), n=n))
+    cfg = scenario.config
+    schedules = [from_commands(cmds[i, :steps[i]], cfg.simulation.dt_s, cfg.efv.alpha_limit_deg,
+                               cfg.efv.heel_limit_deg) if escapable[i] else None for i in range(real)]
+    flown = _replay(scenario, base, per_row, initial, schedules + [None] * (e - real), n)[:real]
+    for i in np.flatnonzero(escapable):
+        o, f = flown[i], best.flight[rows[i]]
+        gaps = (abs(o["evasion_distance_m"] - f["evasion_distance_m"]),
+                abs(o["residual_velocity_mps"] - f["residual_velocity_mps"]))
+        if max(gaps) > AGREEMENT_TOL or o["steps"] != f["steps"] or not o["escaped"]:
+            raise EscapabilityError(f"engagement {lo + i}: the plain simulator does not reproduce the optimiser's "
+                                    f"answer: {o} vs {f}")
+    nan = np.full(real, np.nan)
+    for key, col in (("residual_velocity_mps", "optimal_residual_velocity_mps"),
+                     ("evasion_distance_m", "optimal_evasion_distance_m"), ("time_s", "optimal_time_s")):
+        out[col] = np.where(escapable, [o[key] if o else math.nan for o in flown], nan)
+    out["optimal_steps"] = np.where(escapable, [o["steps"] if o else 0 for o in flown], 0)
+    out["schedules"] = schedules
+    return out
+
+
+def _replay(scenario: Scenario, base, per_row: dict, initial, schedules: list[Schedule | None],
+            slots: int) -> list[dict | None]:
+    """The plain simulator's outcome of each schedule in its own engagement (None where none)."""
+    n = len(schedules)
+    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)._replace(**per_row)
+    dt = scenario.config.simulation.dt_s
+    hold = sched.pad(sched.hold(), slots)
+    stacked = [sched.pad(s.to_jax(dt), slots) if s is not None else hold for s in schedules]
+    cs = sched.CommandSchedule(*(jnp.stack(col) for col in zip(*stacked)))
+    o = jax.device_get(sim.run_batch(params, initial, cs))
+    return [sim.outcome_dict(sim.Outcome(*(np.asarray(x)[i] for x in o))) if s is not None else None
+            for i, s in enumerate(schedules)]
+
+
+def _request(scenario: Scenario, domain: Domain, samples: int, seed: int, config: EscapabilityConfig,
+             warm: list[Schedule]) -> dict:
+    return {"samples": samples, "seed": seed, "scenario": scenario.config.to_dict(),
+            "domain": domain.to_dict(), "config": dataclasses.asdict(config), "warm_starts": [w.to_dict() for w in warm]}
+
+
+def _block_json(block: dict, lo: int) -> dict:
+    cols = {k: np.asarray(v).tolist() for k, v in block.items() if k != "schedules"}
+    files = [f"schedules/e{lo + i:05d}.json" if s is not None else "" for i, s in enumerate(block["schedules"])]
+    return {**cols, "schedule": files}
+
+
+def summarize(columns: dict) -> dict:
+    """The study's headline numbers (the keys `evade escapability --json` prints)."""
+    esc = np.asarray(columns["escapable"], bool)
+    v = np.asarray(columns["optimal_residual_velocity_mps"], float)[esc]
+    n = int(esc.size)
+    return {"engagements": n, "escapable": int(esc.sum()), "escapable_rate": float(esc.mean()) if n else math.nan,
+            "optimal_residual_velocity_mean_mps": float(v.mean()) if v.size else math.nan,
+            "optimal_residual_velocity_median_mps": float(np.median(v)) if v.size else math.nan,
+            "largest_evasion_distance_median_m": float(np.median(columns["largest_evasion_distance_m"]))
+            if n else math.nan}
+
+
+def escapability(scenario: Scenario, out_dir: Path, samples: int = rb.DEFAULT_SAMPLES, seed: int = rb.DEFAULT_SEED,
+                 domain: Domain | None = None, config: EscapabilityConfig = CONFIG,
+                 warm_starts: list[Schedule] | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """The study (module docstring) into out_dir, reusing the blocks a run of the same request left
+    there. Returns {"summary", "rows" (column arrays), "paths", "wall_s"}."""
+    if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
+        raise EscapabilityError(f"--samples {samples!r}: need at least one engagement")
+    domain = domain or Domain()
+    warm_starts = list(warm_starts or [])
+    if 1 + len(warm_starts) > config.starts:
+        raise EscapabilityError(f"{len(warm_starts)} warm start(s) and the full pull-up need {1 + len(warm_starts)} "
+                                f"starts per engagement, more than starts = {config.starts}")
+    say = log or (lambda _: None)
+    out_dir = Path(out_dir)
+    request = json.loads(json.dumps(_request(scenario, domain, samples, seed, config, warm_starts)))
+    req_path = out_dir / "request.json"
+    if req_path.exists():
+        if json.loads(req_path.read_text()) != request:
+            raise EscapabilityError(f"{out_dir} holds a different escapability study (another sample, seed, "
+                                    f"scenario, domain, optimiser or warm start); use another --out")
+    else:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        write_json(req_path, request)
+    warm = np.stack([schedule_rates(scenario, w, config.horizon_steps) for w in warm_starts]) if warm_starts else None
+    t0 = time.perf_counter()
+    size = config.block_engagements
+    blocks = [(lo, min(lo + size, samples)) for lo in range(0, samples, size)]
+    parts, computed, computed_s = [], 0, 0.0
+    for k, (lo, hi) in enumerate(blocks):
+        path = out_dir / "blocks" / f"b{lo:05d}.json"
+        reused = path.exists()
+        if not reused:
+            tb = time.perf_counter()
+            block = optimise_block(scenario, domain, samples, seed, lo, hi, config, warm, log)
+            for i, s in enumerate(block["schedules"]):
+                if s is not None:
+                    atomic_write(out_dir / "schedules" / f"e{lo + i:05d}.json", json.dumps(s.to_dict()) + "\n")
+            path.parent.mkdir(exist_ok=True)
+            write_json(path, _block_json(block, lo), indent=None)
+            computed, computed_s = computed + 1, computed_s + time.perf_counter() - tb
+        parts.append(json.loads(path.read_text()))
+        so_far = summarize(_columns(parts))
+        eta = computed_s / computed * (len(blocks) - k - 1) if computed else math.nan
+        say(f"  block {k + 1}/{len(blocks)} (engagements {lo}-{hi - 1}){', done earlier' if reused else ''}: "
+            f"{so_far['escapable']}/{so_far['engagements']} escapable so far, mean optimal residual velocity "
+            f"{so_far['optimal_residual_velocity_mean_mps']:.2f} m/s; ETA {eta:.0f} s")
+    columns = _columns(parts)
+    summary = summarize(columns)
+    paths = [_write_rows(out_dir / "escapability.csv", columns)]
+    title = f"Escapability of {samples} engagements (seed {seed}): the best open-loop escape of each"
+    paths += list(write_table(out_dir / "escapability_summary", ("quantity", "value"), list(summary.items()), title))
+    wall = time.perf_counter() - t0
+    paths.append(write_json(out_dir / "escapability.json", {"summary": summary, "wall_s": round(wall, 1),
+                                                            "blocks_computed": computed, "blocks": len(blocks)}))
+    return {"summary": summary, "rows": columns, "paths": paths, "wall_s": wall}
+
+
+_INTEGER_COLUMNS = ("index", "optimal_steps")
+
+
+def _columns(parts: list[dict]) -> dict:
+    """The blocks' JSON rows joined into column arrays (null, a NaN or infinity written by
+    write_json, reads back as NaN)."""
+    out = {}
+    for c in COLUMNS:
+        values = [v for p in parts for v in p[c]]
+        if c == "schedule":
+            out[c] = np.asarray(values, dtype=object)
+        elif c == "escapable":
+            out[c] = np.asarray(values, dtype=bool)
+        elif c in _INTEGER_COLUMNS:
+            out[c] = np.asarray(values, dtype=np.int64)
+        else:
+            out[c] = np.asarray([math.nan if v is None else v for v in values], dtype=float)
+    return out
+
+
+def _write_rows(path: Path, columns: dict) -> Path:
+    """One CSV row per engagement (COLUMNS), full precision, atomically; empty cells where an
+    engagement has no optimum."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    def cell(v) -> str:
+        if isinstance(v, str):
+            return v
+        return "" if isinstance(v, (float, np.floating)) and math.isnan(v) else rb._cell(v)
+
+    for i in range(len(columns["index"])):
+        w.writerow([cell(columns[c][i]) for c in COLUMNS])
+    return atomic_write(path, buf.getvalue())

@@ -1,0 +1,176 @@
+"""`evade escapability` (issue 15, part 1): the robustness sample's engagements, bit for bit; each
+answer a flown escape that the plain simulator, in that engagement, reproduces from the written
+schedule; the nominal engagement reaches the best known optimum from its warm start; an engagement
+that cannot be escaped is reported so, with its largest evasion distance; blocks are reused and a
+different request refused.
+
+The optimiser runs at a tiny budget here (TINY: 2 starts, two engagements per block, 2 + 1
+iterations): what is asserted holds for any budget."""
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import evade  # noqa: F401
+from evade.cli import main
+from evade.engagement import simulate as sim
+from evade.engagement.config import ScenarioConfig
+from evade.engagement.scenario import build_scenario
+from evade.engagement.schedule import Schedule
+from evade.environment.randomize import Domain
+from evade.experiments import escapability as esc
+from evade.experiments import robustness as rb
+
+TINY = esc.EscapabilityConfig(starts=2, iterations=(2, 1), block_engagements=2)
+SAMPLES = 3
+"""Two blocks, the second one padded."""
+OPTIMUM = Path(__file__).resolve().parents[1] / "docs" / "results" / "optimum" / "optimum_schedule.json"
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return build_scenario()
+
+
+@pytest.fixture(scope="module")
+def study(scenario, tmp_path_factory):
+    out = tmp_path_factory.mktemp("escapability")
+    return out, esc.escapability(scenario, out, SAMPLES, seed=1, config=TINY)
+
+
+def _csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_the_engagements_are_the_robustness_sample(study, scenario):
+    """The drawn columns equal those `evade robustness --samples 3 --seed 1` writes (the same
+    resets), value for value."""
+    out, r = study
+    env, params = rb.environment(Domain(), scenario)
+    want = rb.drawn(params, rb.sample(env, params, SAMPLES, 1))
+    rows = _csv(out / "escapability.csv")
+    assert [int(x["index"]) for x in rows] == list(range(SAMPLES))
+    for c in rb.DRAWN_COLUMNS:
+        np.testing.assert_array_equal(np.asarray(r["rows"][c], float), np.asarray(want[c], float), err_msg=c)
+        assert [float(x[c]) for x in rows] == [float(v) for v in want[c]], c
+
+
+def test_every_answer_replays_in_its_own_engagement(study, scenario):
+    """Each written schedule, flown by the plain simulator one engagement at a time (simulate.run on
+    that engagement's pursuer and initial state, not the study's batch), gives the reported escape;
+    the escapable verdict is the escape test on it (above R_c = 30 m, no crash)."""
+    out, r = study
+    _, base, per_row, initial = esc.engagements(scenario, Domain(), SAMPLES, 1, 0, SAMPLES)
+    dt = scenario.config.simulation.dt_s
+    rows = _csv(out / "escapability.csv")
+    assert any(x["escapable"] == "True" for x in rows)
+    for i, x in enumerate(rows):
+        if x["escapable"] != "True":
+            assert x["schedule"] == "" and x["optimal_residual_velocity_mps"] == ""
+            continue
+        s = Schedule.from_json(out / x["schedule"], scenario.config.efv.alpha_limit_deg,
+                               scenario.config.efv.heel_limit_deg)
+        params = base._replace(**{k: v[i] for k, v in per_row.items()})
+        s0 = jax.tree_util.tree_map(lambda a: a[i], initial)
+        o = sim.outcome_dict(sim.run(params, s0, s.to_jax(dt)))
+        assert o["escaped"] and o["evasion_distance_m"] > scenario.config.simulation.capture_radius_m
+        assert o["steps"] == int(x["optimal_steps"])
+        assert o["residual_velocity_mps"] == pytest.approx(float(x["optimal_residual_velocity_mps"]), abs=1e-6)
+        assert o["evasion_distance_m"] == pytest.approx(float(x["optimal_evasion_distance_m"]), abs=1e-6)
+        # the full pull-up is one of its starts, so the answer is at least as fast
+        pull = Schedule((0.0,), (scenario.config.efv.alpha_limit_deg,), (scenario.config.initial.efv_heel_deg,))
+        p = sim.outcome_dict(sim.run(params, s0, pull.to_jax(dt)))
+        if p["escaped"]:
+            assert o["residual_velocity_mps"] >= p["residual_velocity_mps"] - 1e-9
+        assert float(x["largest_evasion_distance_m"]) >= o["evasion_distance_m"] - 1e-9
+    s = r["summary"]
+    esc_rows = [x for x in rows if x["escapable"] == "True"]
+    assert s["engagements"] == SAMPLES and s["escapable"] == len(esc_rows)
+    assert s["escapable_rate"] == len(esc_rows) / SAMPLES
+    assert s["optimal_residual_velocity_mean_mps"] == pytest.approx(
+        np.mean([float(x["optimal_residual_velocity_mps"]) for x in esc_rows]), rel=1e-12)
+
+
+def test_the_nominal_engagement_reaches_the_best_known_optimum(scenario, tmp_path):
+    """A zero-width domain is the scenario's engagement: warm-started from the best known optimum
+    (docs/results/optimum, 70.12 m/s), the answer is at least as fast (>= 70.1 m/s, the issue's
+    strength check), and the warm start flown in the study's engagement is the plain simulator's
+    flight of it in the scenario's, to 1e-9."""
+    e = scenario.config.efv
+    best = Schedule.from_json(OPTIMUM, e.alpha_limit_deg, e.heel_limit_deg)
+    known = sim.fly(scenario, best).outcome
+    assert known["escaped"] and known["residual_velocity_mps"] > 70.1
+    r = esc.escapability(scenario, tmp_path, 1, seed=1, domain=Domain.nominal(scenario), config=TINY,
+                         warm_starts=[best])
+    row = {k: v[0] for k, v in r["rows"].items()}
+    assert row["escapable"] and row["optimal_residual_velocity_mps"] >= known["residual_velocity_mps"] - 1e-9
+    assert row["optimal_residual_velocity_mps"] >= 70.1
+    _, base, per_row, initial = esc.engagements(scenario, Domain.nominal(scenario), 1, 1, 0, 1)
+    rates = esc.schedule_rates(scenario, best, TINY.horizon_steps)
+    from evade.engagement import optimize as opt
+
+    f = opt.fly_rates_rows(base, per_row, initial, jnp.asarray(rates)[None], segment_steps=TINY.segment_steps)
+    assert abs(float(f.residual_velocity_mps[0]) - known["residual_velocity_mps"]) < 1e-9
+    assert abs(float(f.evasion_distance_m[0]) - known["evasion_distance_m"]) < 1e-9
+
+
+def test_an_engagement_nobody_escapes_is_reported_so(tmp_path):
+    """A capture radius of 400 m (the nominal engagement starts 2 km apart, and no manoeuvre opens the
+    closest approach that far): not escapable, no schedule, and the largest evasion distance found,
+    below the radius, is at least the no-manoeuvre engagement's."""
+    cfg = ScenarioConfig.from_dict({**ScenarioConfig().to_dict(), "simulation": {
+        **ScenarioConfig().to_dict()["simulation"], "capture_radius_m": 400.0}})
+    scenario = build_scenario(cfg)
+    r = esc.escapability(scenario, tmp_path, 1, seed=1, domain=Domain.nominal(scenario), config=TINY)
+    row = {k: v[0] for k, v in r["rows"].items()}
+    base = sim.fly(scenario, None).outcome
+    assert not row["escapable"] and np.isnan(row["optimal_residual_velocity_mps"]) and row["schedule"] == ""
+    assert base["evasion_distance_m"] - 1e-9 <= row["largest_evasion_distance_m"] < 400.0
+    assert r["summary"]["escapable"] == 0 and r["summary"]["escapable_rate"] == 0.0
+    assert not (tmp_path / "schedules").exists()
+
+
+def test_blocks_are_reused_and_another_request_is_refused(study, scenario):
+    out, r = study
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "blocks").iterdir()}
+    assert sorted(stamps) == ["b00000.json", "b00002.json"]
+    again = esc.escapability(scenario, out, SAMPLES, seed=1, config=TINY)
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "blocks").iterdir()} == stamps
+    assert again["summary"] == r["summary"]
+    for other in (dict(samples=4, seed=1, config=TINY), dict(samples=SAMPLES, seed=2, config=TINY),
+                  dict(samples=SAMPLES, seed=1, config=dataclasses.replace(TINY, seed=1))):
+        with pytest.raises(esc.EscapabilityError, match="different escapability study"):
+            esc.escapability(scenario, out, **other)
+    with pytest.raises(esc.EscapabilityError, match="need at least one engagement"):
+        esc.escapability(scenario, out, 0, seed=1, config=TINY)
+    with pytest.raises(ValueError, match="no polish"):
+        esc.EscapabilityConfig(polish_rounds=1)
+    with pytest.raises(ValueError, match="block_engagements"):
+        esc.EscapabilityConfig(block_engagements=0)
+
+
+def test_cli_escapability(tmp_path, capsys):
+    """`evade escapability --json`: the issue's four keys, the summary's values; bad input is exit 2
+    with the problem named."""
+    args = ["escapability", "--samples", "2", "--seed", "1", "--starts", "2", "--iterations", "2,1",
+            "--block-engagements", "2", "--json"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    got = json.loads(capsys.readouterr().out)
+    saved = json.loads((tmp_path / "a" / "escapability.json").read_text())["summary"]
+    assert set(got) == {"engagements", "escapable", "escapable_rate", "optimal_residual_velocity_mean_mps", "out"}
+    assert got["engagements"] == 2 and all(got[k] == saved[k] for k in ("escapable", "escapable_rate"))
+    assert main(["escapability", "--samples", "0", "--out", str(tmp_path / "b")]) == 2
+    assert "--samples 0" in capsys.readouterr().err
+    assert main(["escapability", "--warm-start", str(tmp_path / "none.json"), "--out", str(tmp_path / "c")]) == 2
+    assert "none.json" in capsys.readouterr().err
+    assert main(["escapability", "--starts", "1", "--warm-start", str(OPTIMUM), "--out", str(tmp_path / "d")]) == 2
+    assert "warm start" in capsys.readouterr().err
+    assert main(["escapability", "--block-engagements", "0", "--out", str(tmp_path / "e")]) == 2
+    assert "--block-engagements" in capsys.readouterr().err
