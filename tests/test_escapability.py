@@ -174,3 +174,40 @@ def test_cli_escapability(tmp_path, capsys):
     assert "warm start" in capsys.readouterr().err
     assert main(["escapability", "--block-engagements", "0", "--out", str(tmp_path / "e")]) == 2
     assert "--block-engagements" in capsys.readouterr().err
+
+
+def test_a_policy_against_the_reference(study, scenario):
+    """`against_reference` on hand-made policy outcomes over the study's engagements: the escapable
+    escape rate counts the escapable engagements the policy escapes, the velocity ratio is the mean
+    of v_policy / v_optimal over them, an escape of an engagement the study did not escape is counted
+    apart; another sample is refused."""
+    out, r = study
+    ref = esc.read_reference(out)
+    cols = {c: np.asarray(r["rows"][c]) for c in rb.DRAWN_COLUMNS}
+    escapable = np.flatnonzero(ref["escapable"])
+    assert len(escapable) >= 1
+    v_opt = ref["optimal_residual_velocity_mps"]
+    escaped = np.zeros(SAMPLES, bool)
+    v = np.full(SAMPLES, 40.0)
+    first = escapable[0]
+    escaped[first], v[first] = True, 0.9 * v_opt[first]  # escapes the first escapable one at 90 %
+    missed = np.flatnonzero(~ref["escapable"])
+    if missed.size:  # an escape the study did not find: counted apart, in no ratio
+        escaped[missed[0]], v[missed[0]] = True, 50.0
+    got = esc.against_reference({**cols, "escaped": escaped, "residual_velocity_mps": v}, out)
+    assert got["escapable"] == len(escapable) and got["escapable_escaped"] == 1
+    assert got["escapable_escape_rate"] == 1 / len(escapable)
+    assert got["residual_velocity_vs_optimum"] == pytest.approx(0.9, rel=1e-12)
+    assert got["escapes_the_reference_missed"] == int(missed.size > 0) and got["faster_than_the_reference"] == 0
+    assert got["policy_escapes"] == int(escaped.sum()) and got["engagements"] == SAMPLES
+    env, params = rb.environment(Domain(), scenario)
+    other = {c: np.asarray(v) for c, v in rb.drawn(params, rb.sample(env, params, SAMPLES, 2)).items()}
+    with pytest.raises(esc.EscapabilityError, match="not this sample's"):
+        esc.against_reference({**other, "escaped": escaped, "residual_velocity_mps": v}, out)
+    with pytest.raises(esc.EscapabilityError, match="no escapability.csv"):
+        esc.read_reference(out / "blocks")
+
+
+def test_cli_robustness_reference_needs_one_agents_sample(tmp_path, capsys):
+    assert main(["robustness", "--agent", str(tmp_path), "--grid", "--reference", str(tmp_path)]) == 2
+    assert "--reference measures one agent's sample" in capsys.readouterr().err

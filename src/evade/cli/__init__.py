@@ -265,6 +265,7 @@ def cmd_robustness(args) -> int:
     """`evade robustness`: a trained policy over a Monte Carlo sample of engagements, or over the range x
     aspect grid (docs/robustness.md)."""
     from evade.experiments import robustness as rb
+    from evade.experiments.escapability import EscapabilityError
     from evade.learners.checkpoint import CheckpointError
 
     backend = _backend(args)
@@ -276,6 +277,8 @@ def cmd_robustness(args) -> int:
         shape = _grid_shape(args.grid_shape)
         if args.grid and len(specs) > 1:
             raise ValueError("--grid flies one agent; compare agents on a sample (--samples)")
+        if args.reference and (args.grid or len(specs) > 1):
+            raise ValueError("--reference measures one agent's sample (--samples), not a grid or a comparison")
         for label, path in specs.items():
             if not Path(path).exists():
                 raise ValueError(f"--agent {path}: no such run directory or checkpoint file")
@@ -303,7 +306,14 @@ def cmd_robustness(args) -> int:
             _log(f"evade robustness: {path}, {samples} engagements (seed {args.seed}) -> {out}")
             result = rb.robustness(agents[next(iter(agents))], out, samples, args.seed, log=_log, backend=backend)
             report = {"agent": path, "samples": samples, "seed": args.seed, "summary": result["summary"]}
-    except (rb.RobustnessError, CheckpointError) as err:
+            if args.reference:
+                from evade.experiments import escapability as esc
+
+                against = esc.against_reference(result["rows"], Path(args.reference))
+                result["paths"] += esc.write_reference(out, against, f"{path} against the escapability study "
+                                                                     f"{args.reference}")
+                report["reference"] = against
+    except (rb.RobustnessError, CheckpointError, EscapabilityError) as err:
         raise UsageError(str(err)) from err
     for p in result["paths"]:
         _log(f"wrote {p}")
@@ -312,6 +322,8 @@ def cmd_robustness(args) -> int:
         _print_json(report)
     elif "summary" in report:
         _print_outcome(result["summary"], False, "robustness (deterministic policy)")
+        if "reference" in report:
+            _print_outcome(report["reference"], False, f"against the per-engagement optimum ({args.reference})")
     else:
         for row in result["rows"]:
             _print_outcome({k: row[k] for k in ("escape_rate", "escapes", "engagements", "residual_velocity_median_mps",

@@ -209,6 +209,9 @@ class Robustness(Json):
     """Output folder."""
     scenario: str | None = field(default=None, metadata={"metavar": "FILE.toml"})
     """Fly (and judge) the agents in this scenario instead of the ones they were trained on."""
+    reference: str | None = field(default=None, metadata={"metavar": "DIR"})
+    """An `evade escapability` study of the same sample (--out of it): the agent's escape rate over
+    its escapable engagements and its residual velocity over the optimum's (robustness_reference.md)."""
 
 
 @dataclass(kw_only=True)

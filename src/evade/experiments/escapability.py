@@ -342,3 +342,62 @@ def _write_rows(path: Path, columns: dict) -> Path:
     for i in range(len(columns["index"])):
         w.writerow([cell(columns[c][i]) for c in COLUMNS])
     return atomic_write(path, buf.getvalue())
+
+
+# --------------------------------------------------------------------------------------------------
+# A policy against the reference (`evade robustness --reference DIR`).
+
+REFERENCE_KEYS = ("engagements", "escapable", "policy_escapes", "escapable_escaped", "escapable_escape_rate",
+                  "residual_velocity_vs_optimum", "escapes_the_reference_missed", "faster_than_the_reference")
+"""residual_velocity_vs_optimum: the mean of v_policy / v_optimal over the escapable engagements the
+policy escapes; escapes_the_reference_missed: engagements the policy escapes and the study did not
+(it is a lower bound); faster_than_the_reference: escapes faster than the study's optimum."""
+
+
+def read_reference(ref_dir: Path) -> dict:
+    """An escapability study's escapability.csv as column arrays (EscapabilityError if absent)."""
+    path = Path(ref_dir) / "escapability.csv"
+    if not path.is_file():
+        raise EscapabilityError(f"--reference {ref_dir}: no escapability.csv there (run evade escapability "
+                                f"--out {ref_dir} first)")
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    out = {}
+    for c in COLUMNS:
+        values = [r[c] for r in rows]
+        if c == "schedule":
+            out[c] = np.asarray(values, dtype=object)
+        elif c == "escapable":
+            out[c] = np.asarray([v == "True" for v in values])
+        else:
+            out[c] = np.asarray([float(v) if v != "" else math.nan for v in values])
+    return out
+
+
+def against_reference(columns: dict, ref_dir: Path) -> dict:
+    """A policy's robustness columns (robustness.csv's: drawn and outcome) against the study in
+    ref_dir, which must hold the same engagements (the same sample and seed): REFERENCE_KEYS."""
+    ref = read_reference(ref_dir)
+    n = len(columns["index"])
+    same = len(ref["index"]) == n and all(np.array_equal(np.asarray(columns[c], float), ref[c])
+                                          for c in rb.DRAWN_COLUMNS)
+    if not same:
+        raise EscapabilityError(f"--reference {ref_dir}: its engagements are not this sample's (run evade "
+                                f"escapability with the same --samples and --seed, and the same --scenario)")
+    esc = ref["escapable"]
+    pol = np.asarray(columns["escaped"], bool)
+    both = esc & pol
+    v_pol = np.asarray(columns["residual_velocity_mps"], float)
+    ratio = v_pol[both] / ref["optimal_residual_velocity_mps"][both]
+    k = int(esc.sum())
+    return {"engagements": n, "escapable": k, "policy_escapes": int(pol.sum()), "escapable_escaped": int(both.sum()),
+            "escapable_escape_rate": both.sum() / k if k else math.nan,
+            "residual_velocity_vs_optimum": float(ratio.mean()) if ratio.size else math.nan,
+            "escapes_the_reference_missed": int((pol & ~esc).sum()),
+            "faster_than_the_reference": int((ratio > 1.0 + 1e-9).sum())}
+
+
+def write_reference(out_dir: Path, summary: dict, title: str) -> list[Path]:
+    """robustness_reference.{csv,md}: the REFERENCE_KEYS of `against_reference`."""
+    rows = [(k, summary[k]) for k in REFERENCE_KEYS]
+    return list(write_table(Path(out_dir) / "robustness_reference", ("quantity", "value"), rows, title))
