@@ -16,8 +16,8 @@ disagree). So an engagement called escapable comes with a flown escape; one call
 one that no start escaped, a lower bound like every local method's: `largest_evasion_distance_m` is
 the largest evasion distance of any flight the search made (ended, not crashed).
 
-Blocks of `BLOCK_ENGAGEMENTS` engagements are written as they finish (blocks/*.json) and reused when
-the same command is run again with the same --out; a different request is refused.
+Blocks of `config.block_engagements` (64) engagements are written as they finish (blocks/*.json) and
+reused when the same command is run again with the same --out; a different request is refused.
 
 Outputs: `escapability.csv` (per engagement: what was drawn, `escapable`, the largest evasion distance,
 the optimum's outcome and its schedule file under schedules/), `escapability_summary.{csv,md}` and
