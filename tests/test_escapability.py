@@ -200,6 +200,10 @@ def test_a_policy_against_the_reference(study, scenario):
     assert got["residual_velocity_vs_optimum"] == pytest.approx(0.9, rel=1e-12)
     assert got["escapes_the_reference_missed"] == int(missed.size > 0) and got["faster_than_the_reference"] == 0
     assert got["policy_escapes"] == int(escaped.sum()) and got["engagements"] == SAMPLES
+    for factor in esc.FACTORS:  # each factor's bins partition the sample and its escapable engagements
+        mine = [row for row in got["by_factor"] if row[0] == factor]
+        assert sum(row[2] for row in mine) == SAMPLES and sum(row[3] for row in mine) == len(escapable)
+        assert sum(row[4] for row in mine) == 1
     env, params = rb.environment(Domain(), scenario)
     other = {c: np.asarray(v) for c, v in rb.drawn(params, rb.sample(env, params, SAMPLES, 2)).items()}
     with pytest.raises(esc.EscapabilityError, match="not this sample's"):

@@ -323,7 +323,9 @@ def cmd_robustness(args) -> int:
     elif "summary" in report:
         _print_outcome(result["summary"], False, "robustness (deterministic policy)")
         if "reference" in report:
-            _print_outcome(report["reference"], False, f"against the per-engagement optimum ({args.reference})")
+            _print_outcome({k: v for k, v in report["reference"].items() if k != "by_factor"}, False,
+                           f"against the per-engagement optimum ({args.reference}; by factor: "
+                           f"robustness_reference_factors.md)")
     else:
         for row in result["rows"]:
             _print_outcome({k: row[k] for k in ("escape_rate", "escapes", "engagements", "residual_velocity_median_mps",

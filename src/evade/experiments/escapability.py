@@ -374,9 +374,47 @@ def read_reference(ref_dir: Path) -> dict:
     return out
 
 
+FACTORS = ("range_m", "aspect_deg", "efv_speed_mps", "nav_ratio", "gravity_compensation", "pfv_lag_s",
+           "obs_noise_std")
+"""The drawn factors `against_reference` breaks its numbers down by: thirds of the sample (equal
+counts) for each, b by its two values."""
+
+
+def _gap(esc: np.ndarray, pol: np.ndarray, v_pol: np.ndarray, v_opt: np.ndarray) -> tuple[int, int, float, float]:
+    """(escapable, escapable escaped, their share, the mean of v_policy / v_optimal over them)."""
+    both = esc & pol
+    k = int(esc.sum())
+    ratio = v_pol[both] / v_opt[both]
+    return k, int(both.sum()), float(both.sum() / k) if k else math.nan, float(ratio.mean()) if ratio.size else math.nan
+
+
+def _factor_bins(values: np.ndarray, name: str) -> list[tuple[str, np.ndarray]]:
+    if name == "gravity_compensation":
+        return [(f"b = {b:g}", values == b) for b in np.unique(values)]
+    if np.ptp(values) == 0:
+        return [(f"{values[0]:.4g}", np.ones(len(values), bool))]
+    edges = np.quantile(values, [0.0, 1 / 3, 2 / 3, 1.0])
+    bins = [(values >= lo) & (values < hi) for lo, hi in zip(edges[:-1], edges[1:])]
+    bins[-1] |= values == edges[-1]
+    return [(f"{lo:.4g} to {hi:.4g}", m) for (lo, hi), m in zip(zip(edges[:-1], edges[1:]), bins)]
+
+
+def reference_by_factor(columns: dict, ref: dict) -> list[tuple]:
+    """(factor, bin, engagements, escapable, escapable escaped, escapable escape rate, mean
+    v_policy / v_optimal) for each bin of each of FACTORS."""
+    esc, pol = ref["escapable"], np.asarray(columns["escaped"], bool)
+    v_pol, v_opt = np.asarray(columns["residual_velocity_mps"], float), ref["optimal_residual_velocity_mps"]
+    rows = []
+    for name in FACTORS:
+        for label, m in _factor_bins(np.asarray(columns[name], float), name):
+            rows.append((name, label, int(m.sum()), *_gap(esc[m], pol[m], v_pol[m], v_opt[m])))
+    return rows
+
+
 def against_reference(columns: dict, ref_dir: Path) -> dict:
     """A policy's robustness columns (robustness.csv's: drawn and outcome) against the study in
-    ref_dir, which must hold the same engagements (the same sample and seed): REFERENCE_KEYS."""
+    ref_dir, which must hold the same engagements (the same sample and seed): REFERENCE_KEYS, and
+    `by_factor` (`reference_by_factor`)."""
     ref = read_reference(ref_dir)
     n = len(columns["index"])
     same = len(ref["index"]) == n and all(np.array_equal(np.asarray(columns[c], float), ref[c])
@@ -386,18 +424,24 @@ def against_reference(columns: dict, ref_dir: Path) -> dict:
                                 f"escapability with the same --samples and --seed, and the same --scenario)")
     esc = ref["escapable"]
     pol = np.asarray(columns["escaped"], bool)
+    v_pol, v_opt = np.asarray(columns["residual_velocity_mps"], float), ref["optimal_residual_velocity_mps"]
+    k, escaped, rate, ratio = _gap(esc, pol, v_pol, v_opt)
     both = esc & pol
-    v_pol = np.asarray(columns["residual_velocity_mps"], float)
-    ratio = v_pol[both] / ref["optimal_residual_velocity_mps"][both]
-    k = int(esc.sum())
-    return {"engagements": n, "escapable": k, "policy_escapes": int(pol.sum()), "escapable_escaped": int(both.sum()),
-            "escapable_escape_rate": both.sum() / k if k else math.nan,
-            "residual_velocity_vs_optimum": float(ratio.mean()) if ratio.size else math.nan,
+    return {"engagements": n, "escapable": k, "policy_escapes": int(pol.sum()), "escapable_escaped": escaped,
+            "escapable_escape_rate": rate, "residual_velocity_vs_optimum": ratio,
             "escapes_the_reference_missed": int((pol & ~esc).sum()),
-            "faster_than_the_reference": int((ratio > 1.0 + 1e-9).sum())}
+            "faster_than_the_reference": int((v_pol[both] > v_opt[both] * (1.0 + 1e-9)).sum()),
+            "by_factor": reference_by_factor(columns, ref)}
+
+
+FACTOR_HEADER = ("factor", "bin", "engagements", "escapable", "escapable escaped", "escapable escape rate",
+                 "v_policy / v_optimal")
 
 
 def write_reference(out_dir: Path, summary: dict, title: str) -> list[Path]:
-    """robustness_reference.{csv,md}: the REFERENCE_KEYS of `against_reference`."""
+    """robustness_reference.{csv,md} (the REFERENCE_KEYS of `against_reference`) and
+    robustness_reference_factors.{csv,md} (its numbers by factor)."""
     rows = [(k, summary[k]) for k in REFERENCE_KEYS]
-    return list(write_table(Path(out_dir) / "robustness_reference", ("quantity", "value"), rows, title))
+    paths = list(write_table(Path(out_dir) / "robustness_reference", ("quantity", "value"), rows, title))
+    return paths + list(write_table(Path(out_dir) / "robustness_reference_factors", FACTOR_HEADER,
+                                    summary["by_factor"], title + ", by factor (thirds of the sample)"))
