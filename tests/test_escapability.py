@@ -212,6 +212,9 @@ def test_a_policy_against_the_reference(study, scenario):
         esc.read_reference(out / "blocks")
 
 
-def test_cli_robustness_reference_needs_one_agents_sample(tmp_path, capsys):
+def test_cli_robustness_reference_needs_one_agents_sample_and_a_study(tmp_path, capsys):
+    """Refused before any agent flies: a grid with --reference, and a folder without a study."""
     assert main(["robustness", "--agent", str(tmp_path), "--grid", "--reference", str(tmp_path)]) == 2
     assert "--reference measures one agent's sample" in capsys.readouterr().err
+    assert main(["robustness", "--agent", str(tmp_path), "--reference", str(tmp_path / "none")]) == 2
+    assert "no escapability.csv there" in capsys.readouterr().err

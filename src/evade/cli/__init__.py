@@ -279,6 +279,9 @@ def cmd_robustness(args) -> int:
             raise ValueError("--grid flies one agent; compare agents on a sample (--samples)")
         if args.reference and (args.grid or len(specs) > 1):
             raise ValueError("--reference measures one agent's sample (--samples), not a grid or a comparison")
+        if args.reference and not (Path(args.reference) / "escapability.csv").is_file():
+            raise ValueError(f"--reference {args.reference}: no escapability.csv there (run evade escapability "
+                             f"--out {args.reference} first)")
         for label, path in specs.items():
             if not Path(path).exists():
                 raise ValueError(f"--agent {path}: no such run directory or checkpoint file")
