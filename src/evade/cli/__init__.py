@@ -264,8 +264,8 @@ def _grid_shape(text: str) -> tuple[int, int]:
 def cmd_robustness(args) -> int:
     """`evade robustness`: a trained policy over a Monte Carlo sample of engagements, or over the range x
     aspect grid (docs/robustness.md)."""
+    from evade.experiments import escapability as esc
     from evade.experiments import robustness as rb
-    from evade.experiments.escapability import EscapabilityError
     from evade.learners.checkpoint import CheckpointError
 
     backend = _backend(args)
@@ -279,9 +279,8 @@ def cmd_robustness(args) -> int:
             raise ValueError("--grid flies one agent; compare agents on a sample (--samples)")
         if args.reference and (args.grid or len(specs) > 1):
             raise ValueError("--reference measures one agent's sample (--samples), not a grid or a comparison")
-        if args.reference and not (Path(args.reference) / "escapability.csv").is_file():
-            raise ValueError(f"--reference {args.reference}: no escapability.csv there (run evade escapability "
-                             f"--out {args.reference} first)")
+        if args.reference:
+            esc.read_reference(Path(args.reference))  # a folder without a study fails before any flight
         for label, path in specs.items():
             if not Path(path).exists():
                 raise ValueError(f"--agent {path}: no such run directory or checkpoint file")
@@ -310,13 +309,11 @@ def cmd_robustness(args) -> int:
             result = rb.robustness(agents[next(iter(agents))], out, samples, args.seed, log=_log, backend=backend)
             report = {"agent": path, "samples": samples, "seed": args.seed, "summary": result["summary"]}
             if args.reference:
-                from evade.experiments import escapability as esc
-
                 against = esc.against_reference(result["rows"], Path(args.reference))
                 result["paths"] += esc.write_reference(out, against, f"{path} against the escapability study "
                                                                      f"{args.reference}")
                 report["reference"] = against
-    except (rb.RobustnessError, CheckpointError, EscapabilityError) as err:
+    except (rb.RobustnessError, CheckpointError, esc.EscapabilityError) as err:
         raise UsageError(str(err)) from err
     for p in result["paths"]:
         _log(f"wrote {p}")
@@ -472,8 +469,6 @@ def cmd_escapability(args) -> int:
     (docs/robustness.md)."""
     from evade.experiments.escapability import EscapabilityConfig, EscapabilityError, escapability
 
-    if args.samples < 1:
-        raise UsageError(f"--samples {args.samples} must be >= 1")
     config = _build(EscapabilityConfig, args, seed=0)  # --seed is the sample's; the random starts' stays 0
     scenario = _load_scenario(args.scenario)
     warm = [_load_schedule(path, scenario) for path in args.warm_start]

@@ -27,7 +27,6 @@ the optimum's outcome and its schedule file under schedules/), `escapability_sum
 from __future__ import annotations
 
 import dataclasses
-import io
 import csv
 import json
 import math
@@ -49,6 +48,7 @@ from evade.engagement.schedule import Schedule, from_commands
 from evade.environment import randomize
 from evade.environment.randomize import Domain
 from evade.experiments import robustness as rb
+from evade.experiments.optimum import reproduces, warm_start_rates
 from evade.experiments.tables import write_table
 from evade.files import atomic_write, write_json
 
@@ -85,9 +85,6 @@ class EscapabilityConfig(opt.OptimizeConfig):
 
 
 CONFIG = EscapabilityConfig()
-AGREEMENT_TOL = 1e-6
-"""Largest accepted difference (m, m/s) between the optimiser's flight of an answer and the plain
-simulator's flight of its written schedule (as evade.experiments.optimum)."""
 COLUMNS = rb.DRAWN_COLUMNS + ("escapable", "largest_evasion_distance_m", "optimal_residual_velocity_mps",
                               "optimal_evasion_distance_m", "optimal_time_s", "optimal_steps", "schedule")
 
@@ -112,8 +109,6 @@ def full_pull_rates(horizon_steps: int) -> np.ndarray:
 def schedule_rates(scenario: Scenario, schedule: Schedule, horizon_steps: int) -> np.ndarray:
     """A schedule's per-step rates in the scenario's engagement (its flight's commands, as
     `optimum.warm_start_rates`); they are applied unchanged to every engagement of the sample."""
-    from evade.experiments.optimum import warm_start_rates
-
     return warm_start_rates(scenario, sim.fly(scenario, schedule), horizon_steps)
 
 
@@ -199,9 +194,7 @@ def optimise_block(scenario: Scenario, domain: Domain, samples: int, seed: int, 
     flown = _replay(scenario, base, per_row, initial, schedules + [None] * (e - real), n)[:real]
     for i in np.flatnonzero(escapable):
         o, f = flown[i], best.flight[rows[i]]
-        gaps = (abs(o["evasion_distance_m"] - f["evasion_distance_m"]),
-                abs(o["residual_velocity_mps"] - f["residual_velocity_mps"]))
-        if max(gaps) > AGREEMENT_TOL or o["steps"] != f["steps"] or not o["escaped"]:
+        if not reproduces(o, f):
             raise EscapabilityError(f"engagement {lo + i}: the plain simulator does not reproduce the optimiser's "
                                     f"answer: {o} vs {f}")
     nan = np.full(real, np.nan)
@@ -216,8 +209,7 @@ def optimise_block(scenario: Scenario, domain: Domain, samples: int, seed: int, 
 def _replay(scenario: Scenario, base, per_row: dict, initial, schedules: list[Schedule | None],
             slots: int) -> list[dict | None]:
     """The plain simulator's outcome of each schedule in its own engagement (None where none)."""
-    n = len(schedules)
-    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)._replace(**per_row)
+    params = sim.broadcast(base, len(schedules))._replace(**per_row)
     dt = scenario.config.simulation.dt_s
     hold = sched.pad(sched.hold(), slots)
     stacked = [sched.pad(s.to_jax(dt), slots) if s is not None else hold for s in schedules]
@@ -299,7 +291,7 @@ def escapability(scenario: Scenario, out_dir: Path, samples: int = rb.DEFAULT_SA
             f"{so_far['optimal_residual_velocity_mean_mps']:.2f} m/s; ETA {eta:.0f} s")
     columns = _columns(parts)
     summary = summarize(columns)
-    paths = [_write_rows(out_dir / "escapability.csv", columns)]
+    paths = [rb.write_rows(out_dir / "escapability.csv", columns, COLUMNS)]
     title = f"Escapability of {samples} engagements (seed {seed}): the best open-loop escape of each"
     paths += list(write_table(out_dir / "escapability_summary", ("quantity", "value"), list(summary.items()), title))
     wall = time.perf_counter() - t0
@@ -311,37 +303,21 @@ def escapability(scenario: Scenario, out_dir: Path, samples: int = rb.DEFAULT_SA
 _INTEGER_COLUMNS = ("index", "optimal_steps")
 
 
+def _typed(column: str, values: list) -> np.ndarray:
+    """A column's values (from a block's JSON or escapability.csv's text) as its array: null or an
+    empty cell (a NaN or infinity, written so) reads back as NaN."""
+    if column == "schedule":
+        return np.asarray(values, dtype=object)
+    if column == "escapable":
+        return np.asarray([v is True or v == "True" for v in values], dtype=bool)
+    if column in _INTEGER_COLUMNS:
+        return np.asarray([int(v) for v in values], dtype=np.int64)
+    return np.asarray([math.nan if v is None or v == "" else float(v) for v in values], dtype=float)
+
+
 def _columns(parts: list[dict]) -> dict:
-    """The blocks' JSON rows joined into column arrays (null, a NaN or infinity written by
-    write_json, reads back as NaN)."""
-    out = {}
-    for c in COLUMNS:
-        values = [v for p in parts for v in p[c]]
-        if c == "schedule":
-            out[c] = np.asarray(values, dtype=object)
-        elif c == "escapable":
-            out[c] = np.asarray(values, dtype=bool)
-        elif c in _INTEGER_COLUMNS:
-            out[c] = np.asarray(values, dtype=np.int64)
-        else:
-            out[c] = np.asarray([math.nan if v is None else v for v in values], dtype=float)
-    return out
-
-
-def _write_rows(path: Path, columns: dict) -> Path:
-    """One CSV row per engagement (COLUMNS), full precision, atomically; empty cells where an
-    engagement has no optimum."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
-    def cell(v) -> str:
-        if isinstance(v, str):
-            return v
-        return "" if isinstance(v, (float, np.floating)) and math.isnan(v) else rb._cell(v)
-
-    for i in range(len(columns["index"])):
-        w.writerow([cell(columns[c][i]) for c in COLUMNS])
-    return atomic_write(path, buf.getvalue())
+    """The blocks' JSON rows joined into column arrays."""
+    return {c: _typed(c, [v for p in parts for v in p[c]]) for c in COLUMNS}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -362,16 +338,7 @@ def read_reference(ref_dir: Path) -> dict:
                                 f"--out {ref_dir} first)")
     with open(path) as f:
         rows = list(csv.DictReader(f))
-    out = {}
-    for c in COLUMNS:
-        values = [r[c] for r in rows]
-        if c == "schedule":
-            out[c] = np.asarray(values, dtype=object)
-        elif c == "escapable":
-            out[c] = np.asarray([v == "True" for v in values])
-        else:
-            out[c] = np.asarray([float(v) if v != "" else math.nan for v in values])
-    return out
+    return {c: _typed(c, [r[c] for r in rows]) for c in COLUMNS}
 
 
 FACTORS = ("range_m", "aspect_deg", "efv_speed_mps", "nav_ratio", "gravity_compensation", "pfv_lag_s",

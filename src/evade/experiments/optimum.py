@@ -32,6 +32,14 @@ simulator's flight of the written schedule. Both fly the same float64 steps; onl
 round trip of the schedule file differs (~1e-16 rad)."""
 
 
+def reproduces(outcome: dict, flight: dict) -> bool:
+    """Whether the plain simulator's outcome of a written schedule is the optimiser's own flight of it:
+    the same end step, an escape, distance and velocity within AGREEMENT_TOL."""
+    gaps = (abs(outcome["evasion_distance_m"] - flight["evasion_distance_m"]),
+            abs(outcome["residual_velocity_mps"] - flight["residual_velocity_mps"]))
+    return max(gaps) <= AGREEMENT_TOL and outcome["steps"] == flight["steps"] and outcome["escaped"]
+
+
 class OptimumError(RuntimeError):
     """The optimiser's answer does not survive the plain simulator, or a policy beats the optimum."""
 
@@ -77,9 +85,7 @@ def find_optimum(scenario: Scenario, config: OptimizeConfig = OptimizeConfig(),
     schedule = from_commands(cmds, cfg.simulation.dt_s, cfg.efv.alpha_limit_deg, cfg.efv.heel_limit_deg)
     traj = sim.fly(scenario, schedule)
     o = traj.outcome
-    gaps = (abs(o["evasion_distance_m"] - result.flight["evasion_distance_m"]),
-            abs(o["residual_velocity_mps"] - result.flight["residual_velocity_mps"]))
-    if max(gaps) > AGREEMENT_TOL or o["steps"] != n or not o["escaped"]:
+    if not reproduces(o, result.flight):
         raise OptimumError(f"the plain simulator does not reproduce the optimiser's answer: {o} vs {result.flight}")
     return Optimum(o, schedule, result, traj)
 

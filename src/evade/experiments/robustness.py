@@ -183,21 +183,24 @@ def drawn(env_params: EnvParams, batch: Engagements, first: int = 0) -> dict:
 
 
 def _cell(v) -> str:
+    if isinstance(v, str):
+        return v
     if isinstance(v, (bool, np.bool_)):
         return str(bool(v))
     if isinstance(v, (int, np.integer)):
         return str(int(v))
-    return repr(float(v))
+    return "" if math.isnan(v) else repr(float(v))
 
 
-def write_rows(path: Path, columns: dict) -> Path:
-    """One CSV row per engagement, full precision (repr), atomically."""
+def write_rows(path: Path, columns: dict, names: tuple[str, ...] = COLUMNS) -> Path:
+    """One CSV row per engagement (the columns `names`), full precision (repr; an empty cell for NaN),
+    atomically."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
+    w.writerow(names)
     n = len(columns["index"])
     for i in range(n):
-        w.writerow([_cell(columns[c][i]) for c in COLUMNS])
+        w.writerow([_cell(columns[c][i]) for c in names])
     return atomic_write(path, buf.getvalue())
 
 
