@@ -182,6 +182,59 @@ def test_margin_ramp_narrows_with_the_noise(scenario):
         PPOConfig(final_ramp_m=0.0)
 
 
+def test_lagrangian_reward_and_multiplier(scenario):
+    """final_mode "lagrange": the terminal reward is R_f (eq. 10) + mu K_v v_E, 0 for a crash; after every
+    update mu moves by lagrange_lr times the margin d - (R_c + margin_m) of the deterministic policy
+    after that update (the optimiser never touches it), within [0, lagrange_max]."""
+    from types import SimpleNamespace
+
+    from evade.engagement.outcome import lagrangian_reward
+    from evade.learners.flight import evaluate_params
+
+    o = SimpleNamespace(evasion_distance_m=jnp.array([25.0, 35.0, 80.0]), residual_velocity_mps=jnp.array([60.0, 60.0, 130.0]),
+                        crashed=jnp.array([False, False, True]), escaped=jnp.array([False, True, False]))
+    # a capture at 25 m: K_d R_c = 25, plus 0.3 * 10 * 60; an escape: 10 * 60 + 30 + 180; a crash: 0
+    np.testing.assert_allclose(np.asarray(lagrangian_reward(o, 30.0, 0.3)), [205.0, 810.0, 0.0])
+
+    cfg = PPOConfig(arch=(8,), total_steps=2 * 8 * 16, num_envs=8, rollout_steps=16, minibatches=2, epochs=2,
+                    final_mode="lagrange", margin_m=1.0, lagrange_init=0.35, lagrange_lr=0.01, lagrange_max=0.6)
+    ppo = PPO(cfg, EscapeEnv())
+    params = EscapeEnv().default_params(scenario)
+    ts = ppo.init(jax.random.PRNGKey(0), params, cfg.schedule)
+    assert float(ts.params["multiplier"]) == pytest.approx(0.35)
+    assert float(ppo.training_params(params, ts.update, ts.params["multiplier"]).reward.multiplier) == pytest.approx(0.35)
+    ts1, metrics = jax.jit(ppo.train_chunk, static_argnums=3)(ts, params, cfg.schedule, 1)
+    kernel = lambda t: np.asarray(t.params["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"])  # noqa: E731
+    assert not np.array_equal(kernel(ts1), kernel(ts))  # it learned
+    judged = evaluate_params(ppo, scenario, ts1.params, ts1.obs_norm)
+    assert not judged["escaped"] and not judged["crashed"]  # one update of a tiny net: the PN capture
+    d = float(metrics["deterministic_distance_m"][0])
+    assert d == pytest.approx(judged["evasion_distance_m"], abs=1e-5)
+    assert float(ts1.params["multiplier"]) == pytest.approx(0.35 + 0.01 * (d - 31.0), rel=1e-6)
+    floor = ts1._replace(params={**ts1.params, "multiplier": jnp.float32(0.2)})  # 0.2 - 0.3: floored at 0
+    assert float(jax.jit(ppo.move_multiplier)(floor, params)[0].params["multiplier"]) == 0.0
+    # the full pull-up (alpha at its rate limit, heel held: a constant mean of (1, 0)) escapes with a
+    # margin of tens of metres: mu rises, up to the ceiling
+    actor = jax.tree_util.tree_map(jnp.zeros_like, ts1.params["actor"])
+    actor["params"]["MLP_0"]["Dense_1"]["bias"] = jnp.array([1.0, 0.0], jnp.float32)
+    pull = ts1._replace(params={**ts1.params, "actor": actor, "multiplier": jnp.float32(0.1)})
+    judged = evaluate_params(ppo, scenario, pull.params, pull.obs_norm)
+    assert judged["escaped"] and judged["evasion_distance_m"] > 40.0, judged
+    moved, d = jax.jit(ppo.move_multiplier)(pull, params)
+    assert float(d) == pytest.approx(judged["evasion_distance_m"], abs=1e-5)
+    assert float(moved.params["multiplier"]) == pytest.approx(0.1 + 0.01 * (float(d) - 31.0), rel=1e-6)
+    high = pull._replace(params={**pull.params, "multiplier": jnp.float32(0.59)})
+    assert float(jax.jit(ppo.move_multiplier)(high, params)[0].params["multiplier"]) == pytest.approx(0.6)
+    with pytest.raises(ValueError, match="ppo.lagrange_init = 1.0 is above ppo.lagrange_max"):
+        PPOConfig(final_mode="lagrange", lagrange_init=1.0)
+    with pytest.raises(ValueError, match="ppo.lagrange_lr"):
+        PPOConfig(lagrange_lr=-1.0)
+    from evade.learners.sac import SACConfig
+
+    with pytest.raises(ValueError, match="sac.final_mode = 'lagrange' is PPO's"):
+        SACConfig(final_mode="lagrange")
+
+
 def test_ppo_learns_to_escape(tmp_path, scenario):
     """PPO learns: without a manoeuvre the EFV is hit (PN nulls every weak manoeuvre: evasion
     distance < 1 m), and the final policy after 1.5M steps of the defaults (64x64, lr0 1e-3, k 2,

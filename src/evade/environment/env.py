@@ -41,12 +41,15 @@ from evade.physics import vec
 OBS_SIZE = 8
 ACTION_SIZE = 2
 
-FINAL_PAPER, FINAL_MARGIN = 0, 1
-FINAL_MODES = {"paper": FINAL_PAPER, "margin": FINAL_MARGIN}
+FINAL_PAPER, FINAL_MARGIN, FINAL_LAGRANGE = 0, 1, 2
+FINAL_MODES = {"paper": FINAL_PAPER, "margin": FINAL_MARGIN, "lagrange": FINAL_LAGRANGE}
 """The terminal reward the learner is paid:
 - paper (default): R_f of eqs. 10-11 (evade.engagement.outcome.final_reward);
 - margin: eq. 10 with the speed's share rising over a ramp below R_c + margin, no cliff at R_c
-  (evade.engagement.outcome.margin_reward; our option, docs/training.md)."""
+  (evade.engagement.outcome.margin_reward; our option, docs/training.md);
+- lagrange: R_f plus a multiplier times K_v v_E for every flight that does not crash
+  (evade.engagement.outcome.lagrangian_reward; our option: PPO moves the multiplier with its
+  deterministic policy's margin, docs/training.md)."""
 
 PV_POTENTIAL, PV_PROSPECTIVE, PV_NONE = 0, 1, 2
 PV_MODES = {"potential": PV_POTENTIAL, "prospective": PV_PROSPECTIVE, "none": PV_NONE}
@@ -77,12 +80,14 @@ class RewardParams(NamedTuple):
     final_mode: jnp.ndarray  # int, one of FINAL_MODES: the terminal reward paid
     margin_m: jnp.ndarray  # the "margin" mode's margin above R_c, m
     ramp_m: jnp.ndarray  # the "margin" mode's ramp of the speed's share, m
+    multiplier: jnp.ndarray  # the "lagrange" mode's multiplier on K_v v_E (dimensionless)
 
 
 def reward_params(
     final_weight: float = 1.0, pe_weight: float = 1.0, pv_weight: float = 1.0, pv_mode: str = "potential",
     speed_gain: float = objective.SPEED_GAIN, prospective_steps: float = 1200.0,
     discount: float = 1.0, final_mode: str = "paper", margin_m: float = 1.0, ramp_m: float = 10.0,
+    multiplier: float = 0.0,
 ) -> RewardParams:
     if pv_mode not in PV_MODES:
         raise ValueError(f"pv_mode = {pv_mode!r}; allowed: {', '.join(PV_MODES)}")
@@ -94,10 +99,12 @@ def reward_params(
         raise ValueError(f"ramp_m = {ramp_m!r} must be positive")
     if not 0.0 < discount <= 1.0:
         raise ValueError(f"discount = {discount!r} must be in (0, 1]")
+    if not multiplier >= 0.0:
+        raise ValueError(f"multiplier = {multiplier!r} must be >= 0")
     f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
     return RewardParams(f(final_weight), f(pe_weight), f(pv_weight), jnp.asarray(PV_MODES[pv_mode], jnp.int32),
                         f(speed_gain), f(prospective_steps), f(discount),
-                        jnp.asarray(FINAL_MODES[final_mode], jnp.int32), f(margin_m), f(ramp_m))
+                        jnp.asarray(FINAL_MODES[final_mode], jnp.int32), f(margin_m), f(ramp_m), f(multiplier))
 
 
 
@@ -168,9 +175,12 @@ def final_reward(rp: RewardParams, o: sim.Outcome, capture_radius_m) -> jnp.ndar
 
 
 def terminal_reward(rp: RewardParams, o: sim.Outcome, capture_radius_m) -> jnp.ndarray:
-    """The terminal reward paid to the learner: R_f, or the margin reward (FINAL_MODES)."""
+    """The terminal reward paid to the learner: R_f, the margin reward or the Lagrangian one
+    (FINAL_MODES)."""
     margin = objective.margin_reward(o, capture_radius_m, rp.margin_m, rp.ramp_m, rp.speed_gain)
-    return jnp.where(rp.final_mode == FINAL_MARGIN, margin, final_reward(rp, o, capture_radius_m))
+    lagrange = objective.lagrangian_reward(o, capture_radius_m, rp.multiplier, rp.speed_gain)
+    return jnp.select([rp.final_mode == FINAL_MARGIN, rp.final_mode == FINAL_LAGRANGE], [margin, lagrange],
+                      final_reward(rp, o, capture_radius_m))
 
 
 def los_angle_rate_radps(params: EnvParams, state: EngagementState):

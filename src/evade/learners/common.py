@@ -28,16 +28,19 @@ def learning_rate(schedule: LearningRateSchedule, env_steps, total_steps):
     return schedule.lr0 * frac**schedule.k
 
 
-def training_params(env_params: EnvParams, config) -> EnvParams:
+def training_params(env_params: EnvParams, config, multiplier=None) -> EnvParams:
     """The environment's parameters with `config`'s reward weights (R_f, R_pe, R_pv and the R_pv form),
     and the shaping discount set to `config.gamma` (potential-based shaping must use the learner's
-    discount). The scenario's own gains (K_v, n_ref) are kept; R_c is the scenario's."""
+    discount). The scenario's own gains (K_v, n_ref) are kept; R_c is the scenario's. `multiplier`:
+    the Lagrangian mode's current multiplier (a traced scalar), 0 without one."""
     base = env_params.reward
     rp = reward_params(config.final_weight, config.pe_weight, config.pv_weight, config.pv_mode,
                        discount=config.gamma, final_mode=config.final_mode, margin_m=config.margin_m,
                        ramp_m=config.ramp_m)
     rp = rp._replace(speed_gain=base.speed_gain,
                      prospective_steps=base.prospective_steps)
+    if multiplier is not None:
+        rp = rp._replace(multiplier=jnp.asarray(multiplier, rp.multiplier.dtype))
     # Phi (R_pv's potential) is the terminal reward of the prospective outcome: the initial state's
     # follows the terminal reward's mode.
     phi0 = terminal_reward(rp, env_params.initial_prospective, env_params.engagement.capture_radius_m)

@@ -38,6 +38,8 @@ class LearnerConfig:
     """Fields that must be positive integers (subclasses add theirs)."""
     layer_fields: ClassVar[tuple[str, ...]] = ("arch",)
     """Fields that are tuples of hidden-layer sizes."""
+    moves_multiplier: ClassVar[bool] = False
+    """Whether this learner moves the Lagrangian mode's multiplier (final_mode "lagrange")."""
 
     arch: tuple[int, ...] = (256, 256, 256)
     """Actor hidden layers (Table 1, ReLU), e.g. 64,64."""
@@ -68,10 +70,12 @@ class LearnerConfig:
     pv_mode: str = field(default="potential", metadata={"choices": PV_MODES})
     """How R_pv is formed when pv_weight > 0 (evade.environment.env.PV_MODES)."""
     final_mode: str = field(default="paper", metadata={"choices": FINAL_MODES})
-    """The terminal reward: paper (R_f, eq. 10) or margin (eq. 10 with the speed's share rising over
-    ramp_m metres below R_c + margin_m instead of jumping at R_c; evade.engagement.outcome.margin_reward)."""
+    """The terminal reward: paper (R_f, eq. 10), margin (eq. 10 with the speed's share rising over
+    ramp_m metres below R_c + margin_m instead of jumping at R_c; evade.engagement.outcome.margin_reward)
+    or lagrange (R_f plus a speed bonus whose multiplier follows the deterministic policy's margin
+    over R_c + margin_m; evade.engagement.outcome.lagrangian_reward; PPO only)."""
     margin_m: float = 1.0
-    """The margin mode's margin above the capture radius, m."""
+    """The margin and lagrange modes' margin above the capture radius, m."""
     ramp_m: float = 10.0
     """The margin mode's ramp, m: the speed's share of the reward rises from 0 at R_c + margin_m -
     ramp_m to 1 at R_c + margin_m (a metre short costs ~K_v v / ramp_m)."""
@@ -103,6 +107,9 @@ class LearnerConfig:
             raise ValueError(f"{n}.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
         if self.final_mode not in FINAL_MODES:
             raise ValueError(f"{n}.final_mode = {self.final_mode!r}; allowed: {', '.join(FINAL_MODES)}")
+        if self.final_mode == "lagrange" and not self.moves_multiplier:
+            raise ValueError(f"{n}.final_mode = 'lagrange' is PPO's (its multiplier follows PPO's deterministic "
+                             f"policy); {n} allows: {', '.join(m for m in FINAL_MODES if m != 'lagrange')}")
         if not self.margin_m >= 0.0:
             raise ValueError(f"{n}.margin_m = {self.margin_m!r} must be >= 0")
         if not self.ramp_m > 0.0:

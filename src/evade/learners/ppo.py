@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import optax
 
 from evade.environment.env import EnvParams, EnvState, EscapeEnv
+from evade.learners import flight
 from evade.learners.common import LearningRateSchedule, learning_rate, training_params
 from evade.learners.config import LearnerConfig
 from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob
@@ -30,6 +31,7 @@ class PPOConfig(LearnerConfig):
     gives are its Tables 1 and 2; the others are ours."""
 
     name: ClassVar[str] = "ppo"
+    moves_multiplier: ClassVar[bool] = True
     positive_ints: ClassVar[tuple[str, ...]] = LearnerConfig.positive_ints + ("epochs", "minibatches")
 
     arch: tuple[int, ...] = (256, 256, 256)
@@ -95,6 +97,20 @@ class PPOConfig(LearnerConfig):
     this over the first `anneal_fraction` of the run. R_pe is what leads the policy off the captured
     plateau (without it no run we measured escaped), and an immediate per-step reward for turning
     the line of sight, which favours pulling harder than the speed asks for."""
+    lagrange_init: float = 0.0
+    """final_mode "lagrange": the multiplier mu of the speed bonus at the start
+    (evade.engagement.outcome.lagrangian_reward); 0: the run starts on eq. 10's R_f."""
+    lagrange_lr: float = 2e-4
+    """final_mode "lagrange": after every update mu moves by this times the deterministic policy's
+    margin, d - (R_c + margin_m) (a crash counts as d = 0), projected onto [0, lagrange_max]: the dual
+    step of a Lagrangian method (the integral term of Stooke et al. 2020). It rises while the judged
+    policy keeps more distance than it needs, and falls while the judged policy is captured, so the
+    noisy policy PPO trains is pushed until its mean, the policy that is judged, just escapes. At the
+    full pull's 35 m margin, 0.007 an update."""
+    lagrange_max: float = 0.5
+    """final_mode "lagrange": mu's ceiling. Below v_pull / (v_capture - v_pull), about 46 / (120 - 46) =
+    0.62 here, every escape pays more than any capture, so the bonus cannot make the captured plateau
+    the better bet."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -107,6 +123,13 @@ class PPOConfig(LearnerConfig):
                 raise ValueError(f"ppo.{name} = {v!r} must be a number or None")
         if self.final_ramp_m is not None and not self.final_ramp_m > 0:
             raise ValueError(f"ppo.final_ramp_m = {self.final_ramp_m!r} must be a positive number or None")
+        for name in ("lagrange_init", "lagrange_lr", "lagrange_max"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0.0:
+                raise ValueError(f"ppo.{name} = {v!r} must be a number >= 0")
+        if self.lagrange_init > self.lagrange_max:
+            raise ValueError(f"ppo.lagrange_init = {self.lagrange_init!r} is above ppo.lagrange_max = "
+                             f"{self.lagrange_max!r}")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
@@ -122,7 +145,7 @@ class ObsNorm(NamedTuple):
 
 
 class TrainState(NamedTuple):
-    params: dict  # {"actor": ..., "critic": ...}
+    params: dict  # {"actor": ..., "critic": ...}; and "multiplier" (a scalar) in the lagrange mode
     opt_state: optax.OptState
     obs_norm: ObsNorm
     env_state: EnvState
@@ -209,13 +232,13 @@ class PPO:
 
         return optax.chain(optax.clip_by_global_norm(c.max_grad_norm), optax.adam(lr, eps=1e-5))
 
-    def training_params(self, env_params: EnvParams, update=None) -> EnvParams:
+    def training_params(self, env_params: EnvParams, update=None, multiplier=None) -> EnvParams:
         """The environment's parameters with this config's reward weights, and the shaping discount
         set to gamma (potential-based shaping must use the learner's discount); shared with SAC and
         DDPG (evade.learners.common). After `update` updates, the margin reward's ramp is the
-        annealed one (config.final_ramp_m)."""
+        annealed one (config.final_ramp_m); `multiplier`: the lagrange mode's current one."""
         c = self.config
-        params = training_params(env_params, c)
+        params = training_params(env_params, c, multiplier)
         if update is None:
             return params
         rp = params.reward
@@ -230,11 +253,39 @@ class PPO:
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         dummy = jnp.zeros((self.env.obs_size,), jnp.float32)
         params = {"actor": self.actor.init(k_actor, dummy), "critic": self.critic.init(k_critic, dummy)}
+        opt_state = self.optimizer(schedule).init(params)
+        if self.lagrangian:
+            params = {**params, "multiplier": jnp.asarray(c.lagrange_init, jnp.float32)}
         obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_env, c.num_envs), env_params)
         norm = ObsNorm(jnp.zeros(self.env.obs_size, jnp.float32), jnp.ones(self.env.obs_size, jnp.float32),
                        jnp.asarray(1e-4, jnp.float32))
         zero = jnp.zeros((), jnp.int32)
-        return TrainState(params, self.optimizer(schedule).init(params), norm, env_state, obs, key, zero, zero)
+        return TrainState(params, opt_state, norm, env_state, obs, key, zero, zero)
+
+    @property
+    def lagrangian(self) -> bool:
+        """Whether the terminal reward is the lagrange mode's, with a multiplier in the state."""
+        return self.config.final_mode == "lagrange"
+
+    @staticmethod
+    def networks(params: dict) -> dict:
+        """The actor's and critic's parameters, what the optimiser updates (without the multiplier)."""
+        return {"actor": params["actor"], "critic": params["critic"]}
+
+    def move_multiplier(self, ts: TrainState, env_params: EnvParams) -> tuple[TrainState, jnp.ndarray]:
+        """The lagrange mode's dual step after an update: fly the deterministic policy (the one that is
+        judged) through the engagement of reset key 0 (the scenario's), and move the multiplier by
+        lagrange_lr times its margin over R_c + margin_m, kept in [0, lagrange_max]. Returns the new
+        state and the flight's evasion distance (0 for a crash)."""
+        c = self.config
+        key = jax.random.PRNGKey(0)
+        obs, state = self.env.reset(key, env_params)
+        o = flight.fly(self.env, env_params, flight.single_policy(self, ts.params, ts.obs_norm), obs, state, key,
+                       env_params.engagement.max_steps, batched=False)
+        d = jnp.where(o.crashed, 0.0, o.evasion_distance_m).astype(jnp.float32)
+        target = (env_params.engagement.capture_radius_m + c.margin_m).astype(jnp.float32)
+        mu = jnp.clip(ts.params["multiplier"] + c.lagrange_lr * (d - target), 0.0, c.lagrange_max)
+        return ts._replace(params={**ts.params, "multiplier": mu.astype(jnp.float32)}), d
 
     def policy(self, params, norm: ObsNorm, obs, update=None):
         """Mean, log-std and value. `update` (updates done) sets an annealed log-std
@@ -259,7 +310,7 @@ class PPO:
     def rollout(self, ts: TrainState, env_params: EnvParams):
         """rollout_steps steps of every environment under the current policy."""
         c = self.config
-        env_params = self.training_params(env_params, ts.update)
+        env_params = self.training_params(env_params, ts.update, ts.params.get("multiplier"))
         batched_step = jax.vmap(self.env.step_autoreset, in_axes=(0, 0, 0, None, None))
 
         def one(carry, _):
@@ -342,7 +393,9 @@ class PPO:
             (params, opt_state), losses = jax.lax.scan(minibatch, (params, opt_state), perm)
             return (params, opt_state, key), losses
 
-        (params, opt_state, key), losses = jax.lax.scan(epoch, (ts.params, ts.opt_state, ts.key), None, c.epochs)
+        (params, opt_state, key), losses = jax.lax.scan(epoch, (self.networks(ts.params), ts.opt_state, ts.key),
+                                                        None, c.epochs)
+        params = {**ts.params, **params}  # the multiplier, if any, is not the optimiser's
         norm = update_norm(ts.obs_norm, flat[0].obs) if c.normalize_obs else ts.obs_norm
         ts = ts._replace(params=params, opt_state=opt_state, key=key, obs_norm=norm, update=ts.update + 1)
         # Means over the update's epochs x minibatches; the explained variance is the rollout's critic
@@ -358,16 +411,21 @@ class PPO:
         per update, shape (n_updates,), the means over its gradient steps of `loss`, `policy_loss`,
         `value_loss`, `entropy`, `approx_kl` and `clip_fraction`, and the critic's
         `explained_variance` over its batch. The metrics are outputs only: training is bitwise the
-        same without them."""
+        same without them. In the lagrange mode, per update also the `multiplier` after it and the
+        deterministic flight's `deterministic_distance_m` that moved it (move_multiplier)."""
 
         def one(ts, _):
             ts, traj = self.rollout(ts, env_params)
             ts, losses = self.update(ts, traj, schedule)
+            extra = {}
+            if self.lagrangian:
+                ts, d = self.move_multiplier(ts, self.training_params(env_params, ts.update))
+                extra = {"multiplier": ts.params["multiplier"], "deterministic_distance_m": d}
             metrics = {"done": traj.done, "evasion_distance_m": traj.evasion_distance_m,
                        "residual_velocity_mps": traj.residual_velocity_mps, "escaped": traj.escaped,
                        "reward": traj.env_reward,
                        **dict(zip(("loss", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
-                                   "explained_variance"), losses))}
+                                   "explained_variance"), losses)), **extra}
             return ts, metrics
 
         return jax.lax.scan(one, ts, None, n_updates)
