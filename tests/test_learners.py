@@ -210,6 +210,7 @@ def test_lagrangian_reward_and_multiplier(scenario):
     assert not judged["escaped"] and not judged["crashed"]  # one update of a tiny net: the PN capture
     d = float(metrics["deterministic_distance_m"][0])
     assert d == pytest.approx(judged["evasion_distance_m"], abs=1e-5)
+    assert float(metrics["deterministic_velocity_mps"][0]) == pytest.approx(judged["residual_velocity_mps"], abs=1e-4)
     assert float(ts1.params["multiplier"]) == pytest.approx(0.35 + 0.01 * (d - 31.0), rel=1e-6)
     floor = ts1._replace(params={**ts1.params, "multiplier": jnp.float32(0.2)})  # 0.2 - 0.3: floored at 0
     assert float(jax.jit(ppo.move_multiplier)(floor, params)[0].params["multiplier"]) == 0.0
@@ -220,7 +221,7 @@ def test_lagrangian_reward_and_multiplier(scenario):
     pull = ts1._replace(params={**ts1.params, "actor": actor, "multiplier": jnp.float32(0.1)})
     judged = evaluate_params(ppo, scenario, pull.params, pull.obs_norm)
     assert judged["escaped"] and judged["evasion_distance_m"] > 40.0, judged
-    moved, d = jax.jit(ppo.move_multiplier)(pull, params)
+    moved, (d, _) = jax.jit(ppo.move_multiplier)(pull, params)
     assert float(d) == pytest.approx(judged["evasion_distance_m"], abs=1e-5)
     assert float(moved.params["multiplier"]) == pytest.approx(0.1 + 0.01 * (float(d) - 31.0), rel=1e-6)
     high = pull._replace(params={**pull.params, "multiplier": jnp.float32(0.59)})

@@ -272,11 +272,11 @@ class PPO:
         """The actor's and critic's parameters, what the optimiser updates (without the multiplier)."""
         return {"actor": params["actor"], "critic": params["critic"]}
 
-    def move_multiplier(self, ts: TrainState, env_params: EnvParams) -> tuple[TrainState, jnp.ndarray]:
+    def move_multiplier(self, ts: TrainState, env_params: EnvParams) -> tuple[TrainState, tuple]:
         """The lagrange mode's dual step after an update: fly the deterministic policy (the one that is
         judged) through the engagement of reset key 0 (the scenario's), and move the multiplier by
         lagrange_lr times its margin over R_c + margin_m, kept in [0, lagrange_max]. Returns the new
-        state and the flight's evasion distance (0 for a crash)."""
+        state and the flight's evasion distance (0 for a crash) and residual velocity."""
         c = self.config
         key = jax.random.PRNGKey(0)
         obs, state = self.env.reset(key, env_params)
@@ -285,7 +285,8 @@ class PPO:
         d = jnp.where(o.crashed, 0.0, o.evasion_distance_m).astype(jnp.float32)
         target = (env_params.engagement.capture_radius_m + c.margin_m).astype(jnp.float32)
         mu = jnp.clip(ts.params["multiplier"] + c.lagrange_lr * (d - target), 0.0, c.lagrange_max)
-        return ts._replace(params={**ts.params, "multiplier": mu.astype(jnp.float32)}), d
+        return ts._replace(params={**ts.params, "multiplier": mu.astype(jnp.float32)}), (
+            d, o.residual_velocity_mps.astype(jnp.float32))
 
     def policy(self, params, norm: ObsNorm, obs, update=None):
         """Mean, log-std and value. `update` (updates done) sets an annealed log-std
@@ -412,15 +413,17 @@ class PPO:
         `value_loss`, `entropy`, `approx_kl` and `clip_fraction`, and the critic's
         `explained_variance` over its batch. The metrics are outputs only: training is bitwise the
         same without them. In the lagrange mode, per update also the `multiplier` after it and the
-        deterministic flight's `deterministic_distance_m` that moved it (move_multiplier)."""
+        deterministic flight that moved it, `deterministic_distance_m` and `deterministic_velocity_mps`
+        (move_multiplier)."""
 
         def one(ts, _):
             ts, traj = self.rollout(ts, env_params)
             ts, losses = self.update(ts, traj, schedule)
             extra = {}
             if self.lagrangian:
-                ts, d = self.move_multiplier(ts, self.training_params(env_params, ts.update))
-                extra = {"multiplier": ts.params["multiplier"], "deterministic_distance_m": d}
+                ts, (d, v) = self.move_multiplier(ts, self.training_params(env_params, ts.update))
+                extra = {"multiplier": ts.params["multiplier"], "deterministic_distance_m": d,
+                         "deterministic_velocity_mps": v}
             metrics = {"done": traj.done, "evasion_distance_m": traj.evasion_distance_m,
                        "residual_velocity_mps": traj.residual_velocity_mps, "escaped": traj.escaped,
                        "reward": traj.env_reward,
