@@ -115,12 +115,15 @@ class Schedule:
         return {"t_s": list(self.t_s), "alpha_deg": list(self.alpha_deg), "heel_deg": list(self.heel_deg)}
 
     def to_jax(self, dt_s: float) -> CommandSchedule:
+        return CommandSchedule(*(jnp.asarray(x) for x in self.to_numpy(dt_s)))
+
+    def to_numpy(self, dt_s: float, length: int | None = None) -> CommandSchedule:
+        """`to_jax`'s arrays as NumPy arrays (the same values), padded with never-active entries to
+        `length` if given (`pad`): many schedules are built without a device call each."""
         steps = [math.ceil(t / dt_s - _SWITCH_TOLERANCE) for t in self.t_s]
-        return CommandSchedule(
-            jnp.asarray(steps, dtype=jnp.int32),
-            jnp.radians(jnp.asarray(self.alpha_deg, dtype=jnp.float64)),
-            jnp.radians(jnp.asarray(self.heel_deg, dtype=jnp.float64)),
-        )
+        cs = CommandSchedule(np.asarray(steps, dtype=np.int32), np.radians(np.asarray(self.alpha_deg, np.float64)),
+                             np.radians(np.asarray(self.heel_deg, np.float64)))
+        return cs if length is None else pad_numpy(cs, length)
 
 
 def from_commands(commands_rad, dt_s: float, alpha_limit_deg: float, heel_limit_deg: float) -> Schedule:
@@ -167,6 +170,16 @@ def pad(schedule: CommandSchedule, length: int) -> CommandSchedule:
         jnp.concatenate([schedule.alpha_rad, jnp.zeros(extra)]),
         jnp.concatenate([schedule.heel_rad, jnp.zeros(extra)]),
     )
+
+
+def pad_numpy(schedule: CommandSchedule, length: int) -> CommandSchedule:
+    """`pad` of NumPy arrays, without a device call."""
+    extra = length - schedule.switch_step.shape[-1]
+    if extra < 0:
+        raise ValueError(f"schedule has {schedule.switch_step.shape[-1]} entries, more than {length}")
+    return CommandSchedule(np.concatenate([schedule.switch_step, np.full(extra, _NEVER, np.int32)]),
+                           np.concatenate([schedule.alpha_rad, np.zeros(extra)]),
+                           np.concatenate([schedule.heel_rad, np.zeros(extra)]))
 
 
 def stack(schedules: Sequence[CommandSchedule]) -> CommandSchedule:

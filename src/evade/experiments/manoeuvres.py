@@ -38,8 +38,10 @@ class Manoeuvre(NamedTuple):
 
 
 def _to_jax(scenario: Scenario, s: Schedule | None) -> sched.CommandSchedule:
-    cs = sched.hold() if s is None else s.to_jax(scenario.config.simulation.dt_s)
-    return sched.pad(cs, SCHEDULE_SLOTS)
+    """The schedule as padded arrays (NumPy: thousands are built per search, each a device call in JAX)."""
+    cs = (sched.CommandSchedule(*(np.asarray(x) for x in sched.hold())) if s is None
+          else s.to_numpy(scenario.config.simulation.dt_s))
+    return sched.pad_numpy(cs, SCHEDULE_SLOTS)
 
 
 def fly_schedules(scenario: Scenario, schedules: list[Schedule | None]) -> list[dict]:
