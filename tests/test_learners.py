@@ -1,6 +1,7 @@
 """PPO: eq. 14, GAE, checkpoints (safe format, clear errors, never overwriting), bitwise resume, and
 the train / evaluate commands."""
 
+import dataclasses
 import json
 
 import jax
@@ -195,13 +196,15 @@ def test_lagrangian_reward_and_multiplier(scenario):
                         crashed=jnp.array([False, False, True]), escaped=jnp.array([False, True, False]))
     # a capture at 25 m: K_d R_c = 25, plus 0.3 * 10 * 60; an escape: 10 * 60 + 30 + 180; a crash: 0
     np.testing.assert_allclose(np.asarray(lagrangian_reward(o, 30.0, 0.3)), [205.0, 810.0, 0.0])
+    # mu < 0 charges the speed: 25 - 300; 630 - 300; a crash as a capture at 0 m: -0.5 * 10 * 130
+    np.testing.assert_allclose(np.asarray(lagrangian_reward(o, 30.0, -0.5)), [-275.0, 330.0, -650.0])
 
     cfg = PPOConfig(arch=(8,), total_steps=2 * 8 * 16, num_envs=8, rollout_steps=16, minibatches=2, epochs=2,
                     final_mode="lagrange", margin_m=1.0, lagrange_init=0.35, lagrange_lr=0.01, lagrange_max=0.6)
     ppo = PPO(cfg, EscapeEnv())
     params = EscapeEnv().default_params(scenario)
     ts = ppo.init(jax.random.PRNGKey(0), params, cfg.schedule)
-    assert float(ts.params["multiplier"]) == pytest.approx(0.35)
+    assert float(ts.params["multiplier"]) == float(ts.params["multiplier_integral"]) == pytest.approx(0.35)
     assert float(ppo.training_params(params, ts.update, ts.params["multiplier"]).reward.multiplier) == pytest.approx(0.35)
     ts1, metrics = jax.jit(ppo.train_chunk, static_argnums=3)(ts, params, cfg.schedule, 1)
     kernel = lambda t: np.asarray(t.params["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"])  # noqa: E731
@@ -212,22 +215,33 @@ def test_lagrangian_reward_and_multiplier(scenario):
     assert d == pytest.approx(judged["evasion_distance_m"], abs=1e-5)
     assert float(metrics["deterministic_velocity_mps"][0]) == pytest.approx(judged["residual_velocity_mps"], abs=1e-4)
     assert float(ts1.params["multiplier"]) == pytest.approx(0.35 + 0.01 * (d - 31.0), rel=1e-6)
-    floor = ts1._replace(params={**ts1.params, "multiplier": jnp.float32(0.2)})  # 0.2 - 0.3: floored at 0
+    def integral(t, mu):
+        return t._replace(params={**t.params, "multiplier_integral": jnp.float32(mu)})
+
+    floor = integral(ts1, 0.2)  # 0.2 - 0.3: floored at 0
     assert float(jax.jit(ppo.move_multiplier)(floor, params)[0].params["multiplier"]) == 0.0
     # the full pull-up (alpha at its rate limit, heel held: a constant mean of (1, 0)) escapes with a
     # margin of tens of metres: mu rises, up to the ceiling
     actor = jax.tree_util.tree_map(jnp.zeros_like, ts1.params["actor"])
     actor["params"]["MLP_0"]["Dense_1"]["bias"] = jnp.array([1.0, 0.0], jnp.float32)
-    pull = ts1._replace(params={**ts1.params, "actor": actor, "multiplier": jnp.float32(0.1)})
+    pull = integral(ts1._replace(params={**ts1.params, "actor": actor}), 0.1)
     judged = evaluate_params(ppo, scenario, pull.params, pull.obs_norm)
     assert judged["escaped"] and judged["evasion_distance_m"] > 40.0, judged
     moved, (d, _) = jax.jit(ppo.move_multiplier)(pull, params)
     assert float(d) == pytest.approx(judged["evasion_distance_m"], abs=1e-5)
     assert float(moved.params["multiplier"]) == pytest.approx(0.1 + 0.01 * (float(d) - 31.0), rel=1e-6)
-    high = pull._replace(params={**pull.params, "multiplier": jnp.float32(0.59)})
+    assert float(moved.params["multiplier_integral"]) == float(moved.params["multiplier"])  # no P term
+    high = integral(pull, 0.59)
     assert float(jax.jit(ppo.move_multiplier)(high, params)[0].params["multiplier"]) == pytest.approx(0.6)
-    with pytest.raises(ValueError, match="ppo.lagrange_init = 1.0 is above ppo.lagrange_max"):
+    # with a proportional term the multiplier is the integral plus kp times the margin, within range
+    pid = PPO(dataclasses.replace(cfg, lagrange_kp=0.002), EscapeEnv())
+    moved = jax.jit(pid.move_multiplier)(integral(pull, 0.1), params)[0].params
+    assert float(moved["multiplier_integral"]) == pytest.approx(0.1 + 0.01 * (float(d) - 31.0), rel=1e-6)
+    assert float(moved["multiplier"]) == pytest.approx(0.1 + 0.012 * (float(d) - 31.0), rel=1e-6)
+    with pytest.raises(ValueError, match=r"ppo.lagrange_init = 1.0 must lie in \[ppo.lagrange_min, ppo.lagrange_max\]"):
         PPOConfig(final_mode="lagrange", lagrange_init=1.0)
+    with pytest.raises(ValueError, match=r"ppo.lagrange_min = -1.5 must be in \[-1, 0\]"):
+        PPOConfig(lagrange_min=-1.5)
     with pytest.raises(ValueError, match="ppo.lagrange_lr"):
         PPOConfig(lagrange_lr=-1.0)
     from evade.learners.sac import SACConfig

@@ -65,20 +65,22 @@ def margin_reward(o, capture_radius_m, margin_m, ramp_m, speed_gain=SPEED_GAIN):
 
 
 def lagrangian_reward(o, capture_radius_m, multiplier, speed_gain=SPEED_GAIN):
-    """R_f of eq. 10 plus a bonus on the speed, mu K_v v_E(t_{n-1}), paid for every flight that does
-    not crash (our option, not the paper's; docs/training.md, "A multiplier on the speed"). mu >= 0 is
-    a multiplier the learner moves with the deterministic policy's margin (evade.learners.ppo): it
-    rises while the judged policy keeps more distance than R_c + margin and falls to 0 while it is
-    captured. At mu = 0 this is R_f itself.
+    """R_f of eq. 10 plus a bonus on the speed, mu K_v v_E(t_{n-1}), for every flight that does not
+    crash; a crash is paid min(mu, 0) K_v v_E, as a capture at distance 0 with no bonus (our option,
+    not the paper's; docs/training.md, "A multiplier on the speed"). mu is a multiplier the learner
+    moves with the deterministic policy's margin (evade.learners.ppo): it rises while the judged policy
+    keeps more distance than R_c + margin and falls while it is captured, below 0 if allowed, where
+    the speed is charged instead of paid, so pulling harder pays. At mu = 0 this is R_f itself.
 
     Why: a policy trained with exploration noise keeps a margin against its own noise, since near the
     cliff of eq. 10 a noisy flight loses K_v v with the probability of a capture; its mean, the
     policy that is judged, then flies the full pull-up at 65 m and 46 m/s (docs/training.md, "The
     final policy"). The bonus pays the speed the margin costs, by as much as the judged policy's
-    margin asks for. Below mu = v_pull / (v_capture - v_pull), about 46 / (120 - 46) = 0.62 here, every
-    escape still pays more than any capture."""
+    margin asks for. For mu in [-1, v_pull / (v_capture - v_pull)], about [-1, 46 / (120 - 46) =
+    0.62] here, every escape pays more than any capture, and a crash never more than a capture as
+    fast."""
     paid = final_reward(o, capture_radius_m, speed_gain) + multiplier * speed_gain * o.residual_velocity_mps
-    return jnp.where(o.crashed, 0.0, paid)
+    return jnp.where(o.crashed, jnp.minimum(multiplier, 0.0) * speed_gain * o.residual_velocity_mps, paid)
 
 
 def escape_velocity(o):

@@ -99,8 +99,8 @@ def reward_params(
         raise ValueError(f"ramp_m = {ramp_m!r} must be positive")
     if not 0.0 < discount <= 1.0:
         raise ValueError(f"discount = {discount!r} must be in (0, 1]")
-    if not multiplier >= 0.0:
-        raise ValueError(f"multiplier = {multiplier!r} must be >= 0")
+    if not multiplier >= -1.0:
+        raise ValueError(f"multiplier = {multiplier!r} must be >= -1")
     f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
     return RewardParams(f(final_weight), f(pe_weight), f(pv_weight), jnp.asarray(PV_MODES[pv_mode], jnp.int32),
                         f(speed_gain), f(prospective_steps), f(discount),

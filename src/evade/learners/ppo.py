@@ -102,15 +102,24 @@ class PPOConfig(LearnerConfig):
     (evade.engagement.outcome.lagrangian_reward); 0: the run starts on eq. 10's R_f."""
     lagrange_lr: float = 2e-4
     """final_mode "lagrange": after every update mu moves by this times the deterministic policy's
-    margin, d - (R_c + margin_m) (a crash counts as d = 0), projected onto [0, lagrange_max]: the dual
-    step of a Lagrangian method (the integral term of Stooke et al. 2020). It rises while the judged
-    policy keeps more distance than it needs, and falls while the judged policy is captured, so the
-    noisy policy PPO trains is pushed until its mean, the policy that is judged, just escapes. At the
-    full pull's 35 m margin, 0.007 an update."""
+    margin, d - (R_c + margin_m) (a crash counts as d = 0), projected onto [lagrange_min,
+    lagrange_max]: the dual step of a Lagrangian method (the integral term of Stooke et al. 2020). It
+    rises while the judged policy keeps more distance than it needs, and falls while the judged
+    policy is captured, so the noisy policy PPO trains is pushed until its mean, the policy that is
+    judged, just escapes. At the full pull's 35 m margin, 0.007 an update."""
     lagrange_max: float = 0.5
     """final_mode "lagrange": mu's ceiling. Below v_pull / (v_capture - v_pull), about 46 / (120 - 46) =
     0.62 here, every escape pays more than any capture, so the bonus cannot make the captured plateau
     the better bet."""
+    lagrange_kp: float = 0.0
+    """final_mode "lagrange": a proportional term, mu = integral + lagrange_kp (d - (R_c + margin_m)),
+    the P of a PID-Lagrangian (Stooke et al. 2020): the integral alone moves by the margin's size, so
+    a judged policy a metre or two under the margin takes hundreds of updates to be pushed back, and
+    one that overshot keeps the push it had."""
+    lagrange_min: float = 0.0
+    """final_mode "lagrange": mu's floor, in [-1, 0]. 0: a captured judged policy trains on R_f. Below
+    0 its captures charge the speed, so that pulling harder, which trades speed for distance, pays
+    (at -1 an escape's speed earns nothing)."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -123,13 +132,18 @@ class PPOConfig(LearnerConfig):
                 raise ValueError(f"ppo.{name} = {v!r} must be a number or None")
         if self.final_ramp_m is not None and not self.final_ramp_m > 0:
             raise ValueError(f"ppo.final_ramp_m = {self.final_ramp_m!r} must be a positive number or None")
-        for name in ("lagrange_init", "lagrange_lr", "lagrange_max"):
+        for name in ("lagrange_init", "lagrange_lr", "lagrange_max", "lagrange_min", "lagrange_kp"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0.0:
-                raise ValueError(f"ppo.{name} = {v!r} must be a number >= 0")
-        if self.lagrange_init > self.lagrange_max:
-            raise ValueError(f"ppo.lagrange_init = {self.lagrange_init!r} is above ppo.lagrange_max = "
-                             f"{self.lagrange_max!r}")
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                raise ValueError(f"ppo.{name} = {v!r} must be a number")
+        for name in ("lagrange_lr", "lagrange_max", "lagrange_kp"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"ppo.{name} = {getattr(self, name)!r} must be >= 0")
+        if not -1.0 <= self.lagrange_min <= 0.0:
+            raise ValueError(f"ppo.lagrange_min = {self.lagrange_min!r} must be in [-1, 0]")
+        if not self.lagrange_min <= self.lagrange_init <= self.lagrange_max:
+            raise ValueError(f"ppo.lagrange_init = {self.lagrange_init!r} must lie in [ppo.lagrange_min, "
+                             f"ppo.lagrange_max] = [{self.lagrange_min!r}, {self.lagrange_max!r}]")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
@@ -145,7 +159,8 @@ class ObsNorm(NamedTuple):
 
 
 class TrainState(NamedTuple):
-    params: dict  # {"actor": ..., "critic": ...}; and "multiplier" (a scalar) in the lagrange mode
+    params: dict  # {"actor": ..., "critic": ...}; in the lagrange mode also "multiplier" (the one the
+    # reward uses) and "multiplier_integral" (its integral term), scalars
     opt_state: optax.OptState
     obs_norm: ObsNorm
     env_state: EnvState
@@ -255,7 +270,8 @@ class PPO:
         params = {"actor": self.actor.init(k_actor, dummy), "critic": self.critic.init(k_critic, dummy)}
         opt_state = self.optimizer(schedule).init(params)
         if self.lagrangian:
-            params = {**params, "multiplier": jnp.asarray(c.lagrange_init, jnp.float32)}
+            mu = jnp.asarray(c.lagrange_init, jnp.float32)
+            params = {**params, "multiplier": mu, "multiplier_integral": mu}
         obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_env, c.num_envs), env_params)
         norm = ObsNorm(jnp.zeros(self.env.obs_size, jnp.float32), jnp.ones(self.env.obs_size, jnp.float32),
                        jnp.asarray(1e-4, jnp.float32))
@@ -275,7 +291,8 @@ class PPO:
     def move_multiplier(self, ts: TrainState, env_params: EnvParams) -> tuple[TrainState, tuple]:
         """The lagrange mode's dual step after an update: fly the deterministic policy (the one that is
         judged) through the engagement of reset key 0 (the scenario's), and move the multiplier by
-        lagrange_lr times its margin over R_c + margin_m, kept in [0, lagrange_max]. Returns the new
+        lagrange_lr times its margin over R_c + margin_m (the integral term), plus lagrange_kp times
+        that margin (the proportional term), each kept in [lagrange_min, lagrange_max]. Returns the new
         state and the flight's evasion distance (0 for a crash) and residual velocity."""
         c = self.config
         key = jax.random.PRNGKey(0)
@@ -284,8 +301,12 @@ class PPO:
                        env_params.engagement.max_steps, batched=False)
         d = jnp.where(o.crashed, 0.0, o.evasion_distance_m).astype(jnp.float32)
         target = (env_params.engagement.capture_radius_m + c.margin_m).astype(jnp.float32)
-        mu = jnp.clip(ts.params["multiplier"] + c.lagrange_lr * (d - target), 0.0, c.lagrange_max)
-        return ts._replace(params={**ts.params, "multiplier": mu.astype(jnp.float32)}), (
+        margin = d - target
+        integral = jnp.clip(ts.params["multiplier_integral"] + c.lagrange_lr * margin, c.lagrange_min, c.lagrange_max)
+        mu = jnp.clip(integral + c.lagrange_kp * margin, c.lagrange_min, c.lagrange_max)
+        params = {**ts.params, "multiplier": mu.astype(jnp.float32),
+                  "multiplier_integral": integral.astype(jnp.float32)}
+        return ts._replace(params=params), (
             d, o.residual_velocity_mps.astype(jnp.float32))
 
     def policy(self, params, norm: ObsNorm, obs, update=None):
