@@ -433,9 +433,9 @@ class PPO:
         per update, shape (n_updates,), the means over its gradient steps of `loss`, `policy_loss`,
         `value_loss`, `entropy`, `approx_kl` and `clip_fraction`, and the critic's
         `explained_variance` over its batch. The metrics are outputs only: training is bitwise the
-        same without them. In the lagrange mode, per update also the `multiplier` after it and the
-        deterministic flight that moved it, `deterministic_distance_m` and `deterministic_velocity_mps`
-        (move_multiplier)."""
+        same without them. In the lagrange mode, per update also the `multiplier` after it, its
+        `multiplier_integral`, and the deterministic flight that moved them, `deterministic_distance_m`
+        and `deterministic_velocity_mps` (move_multiplier)."""
 
         def one(ts, _):
             ts, traj = self.rollout(ts, env_params)
@@ -443,8 +443,8 @@ class PPO:
             extra = {}
             if self.lagrangian:
                 ts, (d, v) = self.move_multiplier(ts, self.training_params(env_params, ts.update))
-                extra = {"multiplier": ts.params["multiplier"], "deterministic_distance_m": d,
-                         "deterministic_velocity_mps": v}
+                extra = {k: ts.params[k] for k in ("multiplier", "multiplier_integral")}
+                extra.update(deterministic_distance_m=d, deterministic_velocity_mps=v)
             metrics = {"done": traj.done, "evasion_distance_m": traj.evasion_distance_m,
                        "residual_velocity_mps": traj.residual_velocity_mps, "escaped": traj.escaped,
                        "reward": traj.env_reward,
