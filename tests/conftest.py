@@ -20,15 +20,12 @@ import pytest
 SMOKE = ["reproduce", "--preset", "smoke"]
 """The command line of the shared smoke run (without --out)."""
 
-SLOWEST_FIRST = ("test_reproduce.py", "test_optimum.py", "test_sweep.py", "test_escapability.py",
-                 "test_distributed.py", "test_offpolicy.py", "test_learners.py", "test_es.py", "test_environment.py",
-                 "test_robustness.py", "test_metrics.py", "test_objective.py", "test_gym.py", "test_fuzz.py",
-                 "test_retreat.py", "test_cli.py", "test_against_reference.py", "test_hardening.py")
-"""Test files by measured wall time, longest first (docs/testing.md's map, from e00a9a7's JUnit file).
-scripts/test.sh hands whole files to two pytest-xdist workers in collection order (`--dist loadfile
---no-loadscope-reorder`): longest first, the two workers finish close together. test_optimum.py goes
-before test_sweep.py, its near-equal: started with the smoke run, it compiles the optimiser's gradient
-that the smoke run's optimum stage then loads from the compile cache."""
+SLOWEST_FIRST = ("test_reproduce.py", "test_optimum.py", "test_sweep.py", "test_offpolicy.py", "test_es.py",
+                 "test_distributed.py", "test_robustness.py", "test_fuzz.py", "test_environment.py",
+                 "test_escapability.py", "test_objective.py", "test_metrics.py", "test_hardening.py")
+"""Test files by measured wall time, longest first (docs/testing.md). scripts/test.sh hands whole files
+to two pytest-xdist workers in collection order (`--dist loadfile --no-loadscope-reorder`): longest
+first, the two workers finish close together."""
 
 
 def pytest_collection_modifyitems(items):
