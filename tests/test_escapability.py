@@ -10,6 +10,7 @@ iterations): what is asserted holds for any budget."""
 import csv
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -26,6 +27,7 @@ from evade.engagement.schedule import Schedule
 from evade.environment.randomize import Domain
 from evade.experiments import escapability as esc
 from evade.experiments import robustness as rb
+from evade.files import finite_or_none
 
 TINY = esc.EscapabilityConfig(starts=2, iterations=(2, 1), block_engagements=2)
 SAMPLES = 3
@@ -210,6 +212,45 @@ def test_a_policy_against_the_reference(study, scenario):
         esc.against_reference({**other, "escaped": escaped, "residual_velocity_mps": v}, out)
     with pytest.raises(esc.EscapabilityError, match="no escapability.csv"):
         esc.read_reference(out / "blocks")
+
+
+def test_the_gap_by_range_and_aspect(tmp_path):
+    """`reference_grid` on six hand-placed engagements in 2 x 2 equal-width bins (ranges 1.5-2.0-2.5
+    km, aspects -30-0-30 deg; a value on an inner edge goes to the upper bin, the largest to the last):
+    each cell's counts, escapable escape rate and mean v_policy / v_optimal worked by hand, NaN where a
+    cell has no escapable engagement or none escaped; the written grid table holds those numbers, the
+    heatmap is a PNG, and the --json form is strict JSON with null for NaN."""
+    nan = math.nan
+    cols = {"range_m": np.array([1500.0, 1999.0, 2000.0, 2500.0, 1500.0, 2500.0]),
+            "aspect_deg": np.array([-30.0, -1.0, 0.0, 30.0, 29.0, -30.0]),
+            "escaped": np.array([True, False, True, True, False, False]),
+            "residual_velocity_mps": np.array([54.0, 40.0, 63.0, 45.0, 40.0, 40.0])}
+    ref = {"escapable": np.array([True, True, True, False, False, True]),
+           "optimal_residual_velocity_mps": np.array([60.0, 50.0, 70.0, nan, nan, 65.0])}
+    g = esc.reference_grid(cols, ref, (2, 2))
+    np.testing.assert_array_equal(g["range_edges_m"], [1500.0, 2000.0, 2500.0])
+    np.testing.assert_array_equal(g["aspect_edges_deg"], [-30.0, 0.0, 30.0])
+    # cells: (0,0) e0 e1; (0,1) e4; (1,0) e5; (1,1) e2 e3
+    np.testing.assert_array_equal(g["engagements"], [[2, 1], [1, 2]])
+    np.testing.assert_array_equal(g["escapable"], [[2, 0], [1, 1]])
+    np.testing.assert_array_equal(g["escapable_escaped"], [[1, 0], [0, 1]])
+    np.testing.assert_array_equal(g["escapable_escape_rate"], [[0.5, nan], [0.0, 1.0]])
+    np.testing.assert_allclose(g["residual_velocity_vs_optimum"], [[54 / 60, nan], [nan, 63 / 70]], rtol=1e-15)
+    summary = {**{k: 0 for k in esc.REFERENCE_KEYS}, "by_factor": [], "grid": g}
+    paths = esc.write_reference(tmp_path, summary, "hand-made")
+    assert tmp_path / "reference_heatmap.png" in paths
+    assert (tmp_path / "reference_heatmap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = _csv(tmp_path / "robustness_reference_grid.csv")
+    rate = lambda r: None if r["escapable_escape_rate"] == "nan" else float(r["escapable_escape_rate"])  # noqa: E731
+    assert [(float(r["range_lo_m"]), float(r["aspect_lo_deg"]), int(r["engagements"]), int(r["escapable"]),
+             int(r["escapable_escaped"]), rate(r)) for r in rows] == [
+        (1500.0, -30.0, 2, 2, 1, 0.5), (1500.0, 0.0, 1, 0, 0, None), (2000.0, -30.0, 1, 1, 0, 0.0),
+        (2000.0, 0.0, 2, 1, 1, 1.0)]
+    assert float(rows[3]["residual_velocity_vs_optimum"]) == 63 / 70
+    text = json.dumps(finite_or_none(esc.grid_json(g)), allow_nan=False)
+    assert json.loads(text)["escapable_escape_rate"] == [[0.5, None], [0.0, 1.0]]
+    one = esc.reference_grid({**cols, "range_m": np.full(6, 2000.0)}, ref, (2, 2))  # no extent: one bin
+    assert one["engagements"].shape == (1, 2) and one["engagements"].sum() == 6
 
 
 def test_cli_robustness_reference_needs_one_agents_sample_and_a_study(tmp_path, capsys):

@@ -312,7 +312,7 @@ def cmd_robustness(args) -> int:
                 against = esc.against_reference(result["rows"], Path(args.reference))
                 result["paths"] += esc.write_reference(out, against, f"{path} against the escapability study "
                                                                      f"{args.reference}")
-                report["reference"] = against
+                report["reference"] = {**against, "grid": esc.grid_json(against["grid"])}
     except (rb.RobustnessError, CheckpointError, esc.EscapabilityError) as err:
         raise UsageError(str(err)) from err
     for p in result["paths"]:
@@ -323,9 +323,9 @@ def cmd_robustness(args) -> int:
     elif "summary" in report:
         _print_outcome(result["summary"], False, "robustness (deterministic policy)")
         if "reference" in report:
-            _print_outcome({k: v for k, v in report["reference"].items() if k != "by_factor"}, False,
+            _print_outcome({k: v for k, v in report["reference"].items() if k not in ("by_factor", "grid")}, False,
                            f"against the per-engagement optimum ({args.reference}; by factor: "
-                           f"robustness_reference_factors.md)")
+                           f"robustness_reference_factors.md; by range x aspect: reference_heatmap.png)")
     else:
         for row in result["rows"]:
             _print_outcome({k: row[k] for k in ("escape_rate", "escapes", "engagements", "residual_velocity_median_mps",

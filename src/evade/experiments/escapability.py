@@ -380,8 +380,8 @@ def reference_by_factor(columns: dict, ref: dict) -> list[tuple]:
 
 def against_reference(columns: dict, ref_dir: Path) -> dict:
     """A policy's robustness columns (robustness.csv's: drawn and outcome) against the study in
-    ref_dir, which must hold the same engagements (the same sample and seed): REFERENCE_KEYS, and
-    `by_factor` (`reference_by_factor`)."""
+    ref_dir, which must hold the same engagements (the same sample and seed): REFERENCE_KEYS,
+    `by_factor` (`reference_by_factor`) and `grid` (`reference_grid`)."""
     ref = read_reference(ref_dir)
     n = len(columns["index"])
     same = len(ref["index"]) == n and all(np.array_equal(np.asarray(columns[c], float), ref[c])
@@ -398,17 +398,81 @@ def against_reference(columns: dict, ref_dir: Path) -> dict:
             "escapable_escape_rate": rate, "residual_velocity_vs_optimum": ratio,
             "escapes_the_reference_missed": int((pol & ~esc).sum()),
             "faster_than_the_reference": int((v_pol[both] > v_opt[both] * (1.0 + 1e-9)).sum()),
-            "by_factor": reference_by_factor(columns, ref)}
+            "by_factor": reference_by_factor(columns, ref), "grid": reference_grid(columns, ref)}
 
 
 FACTOR_HEADER = ("factor", "bin", "engagements", "escapable", "escapable escaped", "escapable escape rate",
                  "v_policy / v_optimal")
 
+REFERENCE_GRID = (4, 4)
+"""Initial ranges x aspects of the gap's heatmap: equal-width bins over the sample's extent of each
+(256 engagements: about 16 a cell)."""
+GRID_KEYS = ("engagements", "escapable", "escapable_escaped", "escapable_escape_rate", "residual_velocity_vs_optimum")
+GRID_HEADER = ("range_lo_m", "range_hi_m", "aspect_lo_deg", "aspect_hi_deg") + GRID_KEYS
+
+
+def _edges(values: np.ndarray, bins: int) -> np.ndarray:
+    """bins + 1 equal-width edges over the values' extent (one bin where they are all equal)."""
+    lo, hi = float(values.min()), float(values.max())
+    return np.array([lo, hi]) if hi == lo else np.linspace(lo, hi, bins + 1)
+
+
+def _cell(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Each value's bin: [edge_k, edge_k+1), the last bin closed."""
+    return np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
+
+
+def reference_grid(columns: dict, ref: dict, shape: tuple[int, int] = REFERENCE_GRID) -> dict:
+    """The gap over initial range x aspect: per cell of `shape` equal-width bins (`_edges`), the
+    engagements, the escapable ones, those of them the policy escapes, that share and the mean
+    v_policy / v_optimal over them (GRID_KEYS, arrays of shape (ranges, aspects); NaN where a cell has
+    no escapable engagement, or none escaped), with the bins' edges."""
+    esc, pol = ref["escapable"], np.asarray(columns["escaped"], bool)
+    v_pol, v_opt = np.asarray(columns["residual_velocity_mps"], float), ref["optimal_residual_velocity_mps"]
+    r, a = np.asarray(columns["range_m"], float), np.asarray(columns["aspect_deg"], float)
+    r_edges, a_edges = _edges(r, shape[0]), _edges(a, shape[1])
+    i, j = _cell(r, r_edges), _cell(a, a_edges)
+    cells = (len(r_edges) - 1, len(a_edges) - 1)
+    grid = {k: np.full(cells, math.nan) for k in GRID_KEYS}
+    for ii, jj in np.ndindex(*cells):
+        m = (i == ii) & (j == jj)
+        k, escaped, rate, ratio = _gap(esc[m], pol[m], v_pol[m], v_opt[m])
+        for key, value in zip(GRID_KEYS, (int(m.sum()), k, escaped, rate, ratio)):
+            grid[key][ii, jj] = value
+    return {"range_edges_m": r_edges, "aspect_edges_deg": a_edges, **grid}
+
+
+def _grid_rows(grid: dict) -> list[tuple]:
+    r, a = grid["range_edges_m"], grid["aspect_edges_deg"]
+    rows = []
+    for i, j in np.ndindex(len(r) - 1, len(a) - 1):
+        counts = [int(grid[k][i, j]) for k in ("engagements", "escapable", "escapable_escaped")]
+        rows.append((r[i], r[i + 1], a[j], a[j + 1], *counts, grid["escapable_escape_rate"][i, j],
+                     grid["residual_velocity_vs_optimum"][i, j]))
+    return rows
+
+
+def grid_json(grid: dict) -> dict:
+    """`reference_grid` as lists (for --json; NaN become null there)."""
+    return {k: np.asarray(v).tolist() for k, v in grid.items()}
+
 
 def write_reference(out_dir: Path, summary: dict, title: str) -> list[Path]:
-    """robustness_reference.{csv,md} (the REFERENCE_KEYS of `against_reference`) and
-    robustness_reference_factors.{csv,md} (its numbers by factor)."""
+    """robustness_reference.{csv,md} (the REFERENCE_KEYS of `against_reference`),
+    robustness_reference_factors.{csv,md} (its numbers by factor), robustness_reference_grid.{csv,md}
+    (by range x aspect cell) and reference_heatmap.png (the grid's escapable escape rate and
+    v_policy / v_optimal)."""
+    from evade.experiments.figures import plot_reference_heatmap
+
+    out_dir = Path(out_dir)
     rows = [(k, summary[k]) for k in REFERENCE_KEYS]
-    paths = list(write_table(Path(out_dir) / "robustness_reference", ("quantity", "value"), rows, title))
-    return paths + list(write_table(Path(out_dir) / "robustness_reference_factors", FACTOR_HEADER,
-                                    summary["by_factor"], title + ", by factor (thirds of the sample)"))
+    paths = list(write_table(out_dir / "robustness_reference", ("quantity", "value"), rows, title))
+    paths += write_table(out_dir / "robustness_reference_factors", FACTOR_HEADER, summary["by_factor"],
+                         title + ", by factor (thirds of the sample)")
+    grid = summary["grid"]
+    paths += write_table(out_dir / "robustness_reference_grid", GRID_HEADER, _grid_rows(grid),
+                         title + ", by initial range x aspect (equal-width bins)")
+    paths.append(plot_reference_heatmap(out_dir / "reference_heatmap.png", grid["range_edges_m"],
+                                        grid["aspect_edges_deg"], grid["escapable_escape_rate"],
+                                        grid["residual_velocity_vs_optimum"], grid["escapable"], title))
+    return paths

@@ -6,7 +6,8 @@
   one pair of axes (`plot_fig9`).
 - The ES refinement: the successful attempts (`plot_evolution`, Fig. 10), the PPO and refined agents'
   commands (`plot_refined_commands`, Fig. 11) and the strategies at equal budgets (`plot_strategies`).
-- Robustness: evasion distance over initial range x aspect (`plot_heatmap`).
+- Robustness: evasion distance over initial range x aspect (`plot_heatmap`), and a policy against the
+  per-engagement optimum over range x aspect bins (`plot_reference_heatmap`).
 
 Figures take the numbers they draw as arguments (the capture radius from the scenario, never a
 constant here); reading run folders is the caller's business, except the episodes.csv files of the
@@ -302,4 +303,29 @@ def plot_heatmap(path: Path, ranges_m: np.ndarray, aspects_deg: np.ndarray, dist
     ax.set_xlabel("initial range (km)")
     ax.set_ylabel("aspect (deg)")
     ax.set_title(title or "evasion distance (other factors nominal)")
+    return save_figure(fig, path)
+
+
+def plot_reference_heatmap(path: Path, range_edges_m: np.ndarray, aspect_edges_deg: np.ndarray, rate: np.ndarray,
+                           ratio: np.ndarray, escapable: np.ndarray, title: str = "") -> Path:
+    """A policy against the per-engagement optimum over initial range x aspect bins (arrays of shape
+    (ranges, aspects); NaN where a cell has nothing to show): the share of the escapable engagements
+    it escapes, and its mean v_policy / v_optimal over those, each cell labelled with its value and,
+    in brackets, its number of escapable engagements."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharey=True)
+    r_km = np.asarray(range_edges_m, float) / 1000.0
+    a = np.asarray(aspect_edges_deg, float)
+    panels = ((rate, "escapable escape rate", (0.0, 1.0)), (ratio, "v_policy / v_optimal", (0.5, 1.0)))
+    for ax, (values, label, (lo, hi)) in zip(axes, panels):
+        values = np.asarray(values, float)
+        mesh = ax.pcolormesh(r_km, a, np.ma.masked_invalid(values).T, cmap="RdYlGn", vmin=lo, vmax=hi)
+        fig.colorbar(mesh, ax=ax, label=label)
+        for i, j in np.ndindex(values.shape):
+            x, y = 0.5 * (r_km[i] + r_km[i + 1]), 0.5 * (a[j] + a[j + 1])
+            text = "-" if np.isnan(values[i, j]) else f"{values[i, j]:.2f}"
+            ax.text(x, y, f"{text}\n({int(escapable[i, j])})", ha="center", va="center", fontsize=8)
+        ax.set_xlabel("initial range (km)")
+        ax.set_title(label)
+    axes[0].set_ylabel("aspect (deg)")
+    fig.suptitle(title or "against the per-engagement optimum", fontsize=10)
     return save_figure(fig, path)
