@@ -4,7 +4,6 @@ its table row and figures."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ from evade.engagement.scenario import Scenario
 from evade.engagement.simulate import fly
 from evade.experiments import figures, paper, tables
 from evade.physics import frames, vec
+from evade.files import write_json
 
 OUTCOME_COLUMNS = (
     "evasion_distance_m", "cpa_distance_m", "residual_velocity_mps", "cpa_residual_velocity_mps",
@@ -110,7 +110,7 @@ def run_reference_engagements(scenario: Scenario, out_dir: Path) -> dict:
         outcomes[name] = traj.outcome
         figures.plot_engagement(scenario, traj, out_dir / "figures", name, description)
         if schedule is not None:
-            tables.atomic_write(out_dir / "schedules" / f"{name}.json", json.dumps(schedule.to_dict()) + "\n")
+            write_json(out_dir / "schedules" / f"{name}.json", schedule.to_dict(), indent=None)
         paper_value = paper.NO_MANOEUVRE_EVASION_M if name == "no_manoeuvre" else ""
         rows.append((name, description, paper_value) + tuple(traj.outcome[k] for k in OUTCOME_COLUMNS))
     tables.write_table(

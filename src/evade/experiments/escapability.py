@@ -50,7 +50,7 @@ from evade.environment.randomize import Domain
 from evade.experiments import robustness as rb
 from evade.experiments.optimum import reproduces, warm_start_rates
 from evade.experiments.tables import write_table
-from evade.files import atomic_write, write_json
+from evade.files import write_json
 
 @dataclass(frozen=True)
 class EscapabilityConfig(opt.OptimizeConfig):
@@ -211,9 +211,9 @@ def _replay(scenario: Scenario, base, per_row: dict, initial, schedules: list[Sc
     """The plain simulator's outcome of each schedule in its own engagement (None where none)."""
     params = sim.broadcast(base, len(schedules))._replace(**per_row)
     dt = scenario.config.simulation.dt_s
-    hold = sched.pad(sched.hold(), slots)
-    stacked = [sched.pad(s.to_jax(dt), slots) if s is not None else hold for s in schedules]
-    cs = sched.CommandSchedule(*(jnp.stack(col) for col in zip(*stacked)))
+    hold = sched.pad_numpy(sched.CommandSchedule(*(np.asarray(x) for x in sched.hold())), slots)
+    stacked = [s.to_numpy(dt, slots) if s is not None else hold for s in schedules]
+    cs = sched.CommandSchedule(*(np.stack(col) for col in zip(*stacked)))
     o = jax.device_get(sim.run_batch(params, initial, cs))
     return [sim.outcome_dict(sim.Outcome(*(np.asarray(x)[i] for x in o))) if s is not None else None
             for i, s in enumerate(schedules)]
@@ -279,7 +279,7 @@ def escapability(scenario: Scenario, out_dir: Path, samples: int = rb.DEFAULT_SA
             block = optimise_block(scenario, domain, samples, seed, lo, hi, config, warm, log)
             for i, s in enumerate(block["schedules"]):
                 if s is not None:
-                    atomic_write(out_dir / "schedules" / f"e{lo + i:05d}.json", json.dumps(s.to_dict()) + "\n")
+                    write_json(out_dir / "schedules" / f"e{lo + i:05d}.json", s.to_dict(), indent=None)
             path.parent.mkdir(exist_ok=True)
             write_json(path, _block_json(block, lo), indent=None)
             computed, computed_s = computed + 1, computed_s + time.perf_counter() - tb

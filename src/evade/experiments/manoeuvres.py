@@ -37,7 +37,7 @@ class Manoeuvre(NamedTuple):
     searched: int  # engagements flown to choose it
 
 
-def _to_jax(scenario: Scenario, s: Schedule | None) -> sched.CommandSchedule:
+def _padded(scenario: Scenario, s: Schedule | None) -> sched.CommandSchedule:
     """The schedule as padded arrays (NumPy: thousands are built per search, each a device call in JAX)."""
     cs = (sched.CommandSchedule(*(np.asarray(x) for x in sched.hold())) if s is None
           else s.to_numpy(scenario.config.simulation.dt_s))
@@ -48,7 +48,7 @@ def fly_schedules(scenario: Scenario, schedules: list[Schedule | None]) -> list[
     """The plain simulator's outcomes of many schedules, in batches of BATCH (padded), one compile."""
     out = []
     for lo in range(0, len(schedules), BATCH):
-        chunk = [_to_jax(scenario, s) for s in schedules[lo:lo + BATCH]]
+        chunk = [_padded(scenario, s) for s in schedules[lo:lo + BATCH]]
         real = len(chunk)
         chunk += [chunk[-1]] * (BATCH - real)
         stacked = sched.CommandSchedule(*(np.stack(col) for col in zip(*chunk)))

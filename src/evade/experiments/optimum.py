@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -25,6 +24,7 @@ from evade.engagement.scenario import Scenario
 from evade.engagement.schedule import Schedule, from_commands, trajectory_commands
 from evade.experiments import figures, tables
 from evade.experiments.manoeuvres import Manoeuvre, classical_manoeuvres
+from evade.files import write_json
 
 AGREEMENT_TOL = 1e-6
 """Largest accepted difference (m, m/s) between the optimiser's own flight of its answer and the plain
@@ -119,7 +119,7 @@ def write_manoeuvre_table(out_dir: Path, manoeuvres: list[Manoeuvre], optimum: d
         g = gap(optimum["residual_velocity_mps"], o["residual_velocity_mps"]) if optimum and o["escaped"] else ("", "")
         rows.append((b.name, b.description, b.parameters, b.searched) + tuple(o[k] for k in OUTCOME_COLUMNS) + g)
         if b.schedule is not None:
-            tables.atomic_write(out_dir / "schedules" / f"{b.name}.json", json.dumps(b.schedule.to_dict()) + "\n")
+            write_json(out_dir / "schedules" / f"{b.name}.json", b.schedule.to_dict(), indent=None)
     if optimum is not None:
         rows.append(("optimum", "optimal open-loop command history (evade optimize)", "per-step rates", "")
                     + tuple(optimum[k] for k in OUTCOME_COLUMNS) + (0.0, 0.0))
@@ -165,7 +165,7 @@ def write_optimum(scenario: Scenario, out_dir: Path, opt: Optimum, config: Optim
     ]
     md = tables.write_table(out_dir / "optimum", ("quantity", "value"), rows,
                             "The optimal open-loop escape (plain simulator)")[1]
-    tables.atomic_write(out_dir / "schedules" / "optimum.json", json.dumps(opt.schedule.to_dict()) + "\n")
+    write_json(out_dir / "schedules" / "optimum.json", opt.schedule.to_dict(), indent=None)
     return [md] + figures.plot_engagement(scenario, opt.trajectory, out_dir / "figures", "optimum",
                                           "optimal open-loop escape")
 

@@ -47,7 +47,8 @@ import numpy as np
 
 from evade.experiments.distributed import Backend, Unit, backend_or_local, run_resumable, where
 from evade.experiments.paper import paper_tables
-from evade.experiments.tables import atomic_write, write_table
+from evade.experiments.tables import write_table
+from evade.files import write_json
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,7 @@ def run_group(group_dir: Path, progress: bool = True, heartbeat: Path | None = N
     done = {"wall_s": round(wall_s, 1), "members": len(members),
             "env_steps": result["updates"] * config.batch_size * len(members),
             "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
-    atomic_write(group_dir / "done.json", json.dumps(done, indent=1) + "\n")
+    write_json(group_dir / "done.json", done)
     return done
 
 
@@ -258,7 +259,7 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
     else:
         if out.exists() and any(out.iterdir()):
             raise SweepError(f"{out} is not empty and holds no sweep; choose another --out")
-        atomic_write(req_path, json.dumps(request, indent=1) + "\n")
+        write_json(req_path, request)
 
     # Cheapest architectures first (weights per layer pair), so that results come early.
     archs = sorted(dict.fromkeys(c.arch for c in grid), key=lambda a: sum(x * y for x, y in zip(a, a[1:])))
@@ -290,7 +291,7 @@ def sweep_ppo(out: Path, scenario, config, grid: list[Configuration], seeds: int
             finished(unit)
         else:
             if not (gdir / "spec.json").exists():
-                atomic_write(gdir / "spec.json", json.dumps(spec, indent=1) + "\n")
+                write_json(gdir / "spec.json", spec)
             units.append(unit)
     run_resumable(backend, units, SweepError, log=log, on_start=started, on_done=finished)
     groups = {}
@@ -412,7 +413,7 @@ def summarize(out: Path, grid, seeds: int, steps: int, groups: dict, log=print) 
                "groups": groups,
                "wall_s": round(sum(g["wall_s"] for g in groups.values()), 1),
                "peak_rss_mib": max(g["peak_rss_mib"] for g in groups.values())}
-    atomic_write(out / "best.json", json.dumps(summary, indent=1) + "\n")
+    write_json(out / "best.json", summary)
     from evade.experiments.figures import plot_sweep_curves
 
     radius_m = json.loads((out / "sweep.json").read_text())["scenario"]["simulation"]["capture_radius_m"]

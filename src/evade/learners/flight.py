@@ -128,13 +128,19 @@ def fly_members(learner, env_params, params, norm, max_steps: int) -> Outcome:
     return fly(learner.env, env_params, member_policy(learner, params, norm), obs, state, keys, max_steps)
 
 
-@partial(jax.jit, static_argnums=(0, 4))
-def fly_agent_outcome(learner, env_params, params, norm, max_steps: int) -> Outcome:
-    """One agent through the scenario's engagement, its outcome (no batch axis)."""
+def fly_nominal(learner, env_params, params, norm, max_steps) -> Outcome:
+    """One agent through the engagement of reset key 0 (the scenario's), its outcome (no batch axis).
+    Not jitted: `fly_agent_outcome` compiles it alone; PPO's lagrange mode flies it inside its update."""
     key = jax.random.PRNGKey(0)
     obs, state = learner.env.reset(key, env_params)
     return fly(learner.env, env_params, single_policy(learner, params, norm), obs, state, key, max_steps,
                batched=False)
+
+
+@partial(jax.jit, static_argnums=(0, 4))
+def fly_agent_outcome(learner, env_params, params, norm, max_steps: int) -> Outcome:
+    """One agent through the scenario's engagement, its outcome (no batch axis)."""
+    return fly_nominal(learner, env_params, params, norm, max_steps)
 
 
 @partial(jax.jit, static_argnums=(0, 4))

@@ -295,10 +295,7 @@ class PPO:
         that margin (the proportional term), each kept in [lagrange_min, lagrange_max]. Returns the new
         state and the flight's evasion distance (0 for a crash) and residual velocity."""
         c = self.config
-        key = jax.random.PRNGKey(0)
-        obs, state = self.env.reset(key, env_params)
-        o = flight.fly(self.env, env_params, flight.single_policy(self, ts.params, ts.obs_norm), obs, state, key,
-                       env_params.engagement.max_steps, batched=False)
+        o = flight.fly_nominal(self, env_params, ts.params, ts.obs_norm, env_params.engagement.max_steps)
         d = jnp.where(o.crashed, 0.0, o.evasion_distance_m).astype(jnp.float32)
         target = (env_params.engagement.capture_radius_m + c.margin_m).astype(jnp.float32)
         margin = d - target
