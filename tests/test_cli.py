@@ -117,7 +117,8 @@ def test_every_flag_default_is_its_dataclass_default():
         seen = set()
         for cls in c.sections:
             for f in dataclasses.fields(cls):
-                if f.name in required and f.default is dataclasses.MISSING and f.name not in seen:
+                if f.name in required and f.default is dataclasses.MISSING and \
+                        f.default_factory is dataclasses.MISSING and f.name not in seen:
                     argv += [flag_of(f), required[f.name]]
                 seen.add(f.name)
         args = _parse(argv)

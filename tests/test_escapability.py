@@ -69,7 +69,7 @@ def test_every_answer_replays_in_its_own_engagement(study, scenario):
     that engagement's pursuer and initial state, not the study's batch), gives the reported escape;
     the escapable verdict is the escape test on it (above R_c = 30 m, no crash)."""
     out, r = study
-    _, base, per_row, initial = esc.engagements(scenario, Domain(), SAMPLES, 1, 0, SAMPLES)
+    _, base, per_row, initial = rb.engagements(scenario, Domain(), SAMPLES, 1, 0, SAMPLES)
     dt = scenario.config.simulation.dt_s
     rows = _csv(out / "escapability.csv")
     assert any(x["escapable"] == "True" for x in rows)
@@ -114,7 +114,7 @@ def test_the_nominal_engagement_reaches_the_best_known_optimum(scenario, tmp_pat
     row = {k: v[0] for k, v in r["rows"].items()}
     assert row["escapable"] and row["optimal_residual_velocity_mps"] >= known["residual_velocity_mps"] - 1e-9
     assert row["optimal_residual_velocity_mps"] >= 70.1
-    _, base, per_row, initial = esc.engagements(scenario, Domain.nominal(scenario), 1, 1, 0, 1)
+    _, base, per_row, initial = rb.engagements(scenario, Domain.nominal(scenario), 1, 1, 0, 1)
     rates = esc.schedule_rates(scenario, best, TINY.horizon_steps)
     from evade.engagement import optimize as opt
 
@@ -251,6 +251,43 @@ def test_the_gap_by_range_and_aspect(tmp_path):
     assert json.loads(text)["escapable_escape_rate"] == [[0.5, None], [0.0, 1.0]]
     one = esc.reference_grid({**cols, "range_m": np.full(6, 2000.0)}, ref, (2, 2))  # no extent: one bin
     assert one["engagements"].shape == (1, 2) and one["engagements"].sum() == 6
+
+
+def test_an_open_loop_schedule_over_the_sample(study, scenario, tmp_path, capsys):
+    """`robustness --schedule`: on a zero-width domain every engagement is the scenario's, so each row
+    is the plain simulator's flight of the schedule there (sim.fly), field for field; on the study's
+    sample the drawn columns are the robustness sample's, and `--reference` sets the schedule beside
+    the study as it does an agent (its numbers are `against_reference` of the written rows)."""
+    e = scenario.config.efv
+    pull = Schedule((0.0,), (e.alpha_limit_deg,), (scenario.config.initial.efv_heel_deg,))
+    want = sim.fly(scenario, pull).outcome
+    r = rb.schedule_robustness(scenario, pull, None, 2, seed=1, domain=Domain.nominal(scenario))
+    for i in range(2):
+        got = sim.outcome_dict(sim.Outcome(*(np.asarray(r["rows"][k])[i] for k in sim.Outcome._fields)))
+        assert got == want
+    out, _ = study
+    path = tmp_path / "pull.json"
+    path.write_text(json.dumps(pull.to_dict()))
+    assert main(["robustness", "--schedule", str(path), "--samples", str(SAMPLES), "--seed", "1",
+                 "--reference", str(out), "--out", str(tmp_path / "rob"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    rows = _csv(tmp_path / "rob" / "robustness.csv")
+    env, params = rb.environment(Domain(), scenario)
+    drawn = rb.drawn(params, rb.sample(env, params, SAMPLES, 1))
+    for c in rb.DRAWN_COLUMNS:
+        assert [float(x[c]) for x in rows] == [float(v) for v in drawn[c]], c
+    cols = {c: np.array([float(x[c]) for x in rows]) for c in rb.DRAWN_COLUMNS + ("residual_velocity_mps",)}
+    cols["escaped"] = np.array([x["escaped"] == "True" for x in rows])
+    against = esc.against_reference(cols, out)
+    for k in esc.REFERENCE_KEYS:
+        assert report["reference"][k] == pytest.approx(against[k], nan_ok=True), k
+    assert report["summary"]["escapes"] == int(cols["escaped"].sum())
+    assert (tmp_path / "rob" / "reference_heatmap.png").is_file()
+    for argv, msg in ((["--agent", str(tmp_path), "--schedule", str(path)], "give one"),
+                      ([], "give --agent PATH"), (["--schedule", str(path), "--grid"], "not the grid")):
+        assert main(["robustness", *argv, "--out", str(tmp_path / "refused")]) == 2
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()
 
 
 def test_cli_robustness_reference_needs_one_agents_sample_and_a_study(tmp_path, capsys):

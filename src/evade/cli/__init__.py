@@ -262,14 +262,20 @@ def _grid_shape(text: str) -> tuple[int, int]:
 
 
 def cmd_robustness(args) -> int:
-    """`evade robustness`: a trained policy over a Monte Carlo sample of engagements, or over the range x
-    aspect grid (docs/robustness.md)."""
+    """`evade robustness`: a trained policy (or an open-loop schedule) over a Monte Carlo sample of
+    engagements, or a policy over the range x aspect grid (docs/robustness.md)."""
     from evade.experiments import escapability as esc
     from evade.experiments import robustness as rb
     from evade.learners.checkpoint import CheckpointError
 
     backend = _backend(args)
     try:
+        if args.agent and args.schedule:
+            raise ValueError("--agent and --schedule: give one, an agent or an open-loop schedule")
+        if not args.agent and not args.schedule:
+            raise ValueError("give --agent PATH (one or more), or --schedule FILE.json")
+        if args.schedule and args.grid:
+            raise ValueError("--schedule flies a sample (--samples), not the grid")
         specs = _agent_specs(args.agent)
         samples = args.samples
         if samples < 1:
@@ -288,31 +294,38 @@ def cmd_robustness(args) -> int:
         raise UsageError(str(err)) from err
     out = Path(args.out)
     try:
-        agents = dict(specs)
-        if args.scenario:  # judged by another scenario (its capture radius, its engagement)
-            from evade.learners.registry import load_agent
-
+        if args.schedule:  # an open-loop manoeuvre, measured as a policy is
             scenario = _load_scenario(args.scenario)
-            agents = {label: load_agent(path, scenario) for label, path in specs.items()}
-        if len(specs) > 1:
-            _log(f"evade robustness: {len(specs)} agents on {samples} engagements (seed {args.seed}) -> {out}")
-            result = rb.compare_robustness(out, agents, samples, args.seed, log=_log, backend=backend)
-            report = {"agents": result["rows"]}
-        elif args.grid:
-            (path,) = specs.values()
-            _log(f"evade robustness: {path}, {shape[0]}x{shape[1]} range x aspect grid -> {out}")
-            result = rb.robustness_grid(agents[next(iter(agents))], out, shape, log=_log, backend=backend)
-            report = {"agent": path, "grid": list(shape), "summary": result["summary"]}
+            path = args.schedule
+            _log(f"evade robustness: the schedule {path}, {samples} engagements (seed {args.seed}) -> {out}")
+            result = rb.schedule_robustness(scenario, _load_schedule(path, scenario), out, samples, args.seed,
+                                            title=f"Robustness of {path}: {samples} engagements, seed {args.seed}")
+            report = {"schedule": path, "samples": samples, "seed": args.seed, "summary": result["summary"]}
         else:
-            (path,) = specs.values()
-            _log(f"evade robustness: {path}, {samples} engagements (seed {args.seed}) -> {out}")
-            result = rb.robustness(agents[next(iter(agents))], out, samples, args.seed, log=_log, backend=backend)
-            report = {"agent": path, "samples": samples, "seed": args.seed, "summary": result["summary"]}
-            if args.reference:
-                against = esc.against_reference(result["rows"], Path(args.reference))
-                result["paths"] += esc.write_reference(out, against, f"{path} against the escapability study "
-                                                                     f"{args.reference}")
-                report["reference"] = {**against, "grid": esc.grid_json(against["grid"])}
+            agents = dict(specs)
+            if args.scenario:  # judged by another scenario (its capture radius, its engagement)
+                from evade.learners.registry import load_agent
+
+                scenario = _load_scenario(args.scenario)
+                agents = {label: load_agent(p, scenario) for label, p in specs.items()}
+            path = next(iter(specs.values()))
+            if len(specs) > 1:
+                _log(f"evade robustness: {len(specs)} agents on {samples} engagements (seed {args.seed}) -> {out}")
+                result = rb.compare_robustness(out, agents, samples, args.seed, log=_log, backend=backend)
+                report = {"agents": result["rows"]}
+            elif args.grid:
+                _log(f"evade robustness: {path}, {shape[0]}x{shape[1]} range x aspect grid -> {out}")
+                result = rb.robustness_grid(agents[next(iter(agents))], out, shape, log=_log, backend=backend)
+                report = {"agent": path, "grid": list(shape), "summary": result["summary"]}
+            else:
+                _log(f"evade robustness: {path}, {samples} engagements (seed {args.seed}) -> {out}")
+                result = rb.robustness(agents[next(iter(agents))], out, samples, args.seed, log=_log, backend=backend)
+                report = {"agent": path, "samples": samples, "seed": args.seed, "summary": result["summary"]}
+        if args.reference:  # one sample (checked above)
+            against = esc.against_reference(result["rows"], Path(args.reference))
+            result["paths"] += esc.write_reference(out, against, f"{path} against the escapability study "
+                                                                 f"{args.reference}")
+            report["reference"] = {**against, "grid": esc.grid_json(against["grid"])}
     except (rb.RobustnessError, CheckpointError, esc.EscapabilityError) as err:
         raise UsageError(str(err)) from err
     for p in result["paths"]:

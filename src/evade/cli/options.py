@@ -194,9 +194,12 @@ class Optimize(Scenario, Json):
 
 @dataclass(kw_only=True)
 class Robustness(Json):
-    agent: list[str] = field(metadata={"metavar": "PATH"})
+    agent: list[str] = field(default_factory=list, metadata={"metavar": "PATH"})
     """A run's --out directory or checkpoint file; repeat as LABEL=PATH to compare agents on one
     sample (robustness_compare.csv/md)."""
+    schedule: str | None = field(default=None, metadata={"metavar": "FILE.json"})
+    """An open-loop command schedule (`evade simulate --schedule`'s format) instead of an agent, flown
+    by the plain simulator on the same engagements (--samples only)."""
     samples: int = field(default=rb.DEFAULT_SAMPLES, metadata={"metavar": "N", "exclusive": "what"})
     """Engagements in the Monte Carlo sample."""
     grid: bool = field(default=False, metadata={"exclusive": "what"})

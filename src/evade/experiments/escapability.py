@@ -45,9 +45,9 @@ from evade.engagement import schedule as sched
 from evade.engagement import simulate as sim
 from evade.engagement.scenario import Scenario
 from evade.engagement.schedule import Schedule, from_commands
-from evade.environment import randomize
 from evade.environment.randomize import Domain
 from evade.experiments import robustness as rb
+from evade.experiments.robustness import engagements
 from evade.experiments.optimum import reproduces, warm_start_rates
 from evade.experiments.tables import write_table
 from evade.files import write_json
@@ -110,28 +110,6 @@ def schedule_rates(scenario: Scenario, schedule: Schedule, horizon_steps: int) -
     """A schedule's per-step rates in the scenario's engagement (its flight's commands, as
     `optimum.warm_start_rates`); they are applied unchanged to every engagement of the sample."""
     return warm_start_rates(scenario, sim.fly(scenario, schedule), horizon_steps)
-
-
-def engagements(scenario: Scenario, domain: Domain, samples: int, seed: int, lo: int, hi: int):
-    """Engagements lo..hi-1 of the robustness sample, as `evade robustness` flies them: (drawn
-    columns, the scenario's EngagementParams, the fields each engagement's pursuer changes in them
-    (`randomize.apply_episode`: per engagement, a leading axis), initial EngagementStates)."""
-    env, params = rb.environment(domain, scenario)
-    # drawn in the robustness study's own blocks: a batch's size changes its draws in the last bits
-    parts = [rb.sample(env, params, samples, seed, a, b) for a, b in rb.blocks(samples) if a < hi and b > lo]
-    first = max(a for a, _ in rb.blocks(samples) if a <= lo)
-    batch = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[lo - first:hi - first], *parts)
-    base = params.engagement
-    eng = jax.vmap(lambda d: randomize.apply_episode(base, d, params.episode, domain.lagged))(batch.states.episode)
-    per_row = {}
-    for name in base._fields:
-        mine, theirs = getattr(base, name), getattr(eng, name)
-        if theirs is None or mine is None:
-            if theirs is not None:
-                per_row[name] = theirs
-        elif not jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), mine, theirs)):
-            per_row[name] = theirs
-    return rb.drawn(params, batch, lo), base, per_row, batch.states.engagement
 
 
 @partial(jax.jit, static_argnames=("n",))

@@ -33,7 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evade.engagement import schedule as sched
 from evade.engagement import simulate as sim
+from evade.engagement.scenario import Scenario
+from evade.engagement.schedule import Schedule
 from evade.environment import randomize
 from evade.environment.env import EnvParams, EscapeEnv
 from evade.environment.randomize import Domain
@@ -180,6 +183,49 @@ def drawn(env_params: EnvParams, batch: Engagements, first: int = 0) -> dict:
         "pfv_lag_s": np.asarray(draw.pfv_lag_s),
         "obs_noise_std": np.asarray(draw.obs_noise_std),
     }
+
+
+def engagements(scenario: Scenario, domain: Domain, samples: int, seed: int, lo: int, hi: int):
+    """Engagements lo..hi-1 of the robustness sample, as `evade robustness` flies them: (drawn
+    columns, the scenario's EngagementParams, the fields each engagement's pursuer changes in them
+    (`randomize.apply_episode`: per engagement, a leading axis), initial EngagementStates)."""
+    env, params = environment(domain, scenario)
+    # drawn in the robustness study's own blocks: a batch's size changes its draws in the last bits
+    parts = [sample(env, params, samples, seed, a, b) for a, b in blocks(samples) if a < hi and b > lo]
+    first = max(a for a, _ in blocks(samples) if a <= lo)
+    batch = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[lo - first:hi - first], *parts)
+    base = params.engagement
+    eng = jax.vmap(lambda d: randomize.apply_episode(base, d, params.episode, domain.lagged))(batch.states.episode)
+    per_row = {}
+    for name in base._fields:
+        mine, theirs = getattr(base, name), getattr(eng, name)
+        if theirs is None or mine is None:
+            if theirs is not None:
+                per_row[name] = theirs
+        elif not jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), mine, theirs)):
+            per_row[name] = theirs
+    return drawn(params, batch, lo), base, per_row, batch.states.engagement
+
+
+def schedule_robustness(scenario, schedule: Schedule, out_dir: Path | None, samples: int = DEFAULT_SAMPLES,
+                        seed: int = DEFAULT_SEED, domain: Domain | None = None, title: str = "") -> dict:
+    """An open-loop schedule (e.g. the full pull-up) flown by the plain simulator on each of the
+    engagements `robustness` flies an agent on (the same draws: `engagements`), so that a manoeuvre is
+    measured as a policy is, `--reference` included. Writes and returns what `robustness` does."""
+    domain = domain or Domain()
+    if samples < 1:
+        raise RobustnessError(f"--samples {samples}: need at least one engagement")
+    cs = schedule.to_numpy(scenario.config.simulation.dt_s)
+    parts = []
+    for lo, hi in blocks(samples):
+        columns, base, per_row, initial = engagements(scenario, domain, samples, seed, lo, hi)
+        n = hi - lo
+        stacked = sched.CommandSchedule(*(np.broadcast_to(x, (n, *x.shape)) for x in cs))
+        o = jax.device_get(sim.run_batch(sim.broadcast(base, n)._replace(**per_row), initial, stacked))
+        parts.append({**columns, **{k: np.asarray(v) for k, v in zip(sim.Outcome._fields, o)}})
+    columns = {k: np.concatenate([p[k] for p in parts]) for k in COLUMNS}
+    return _write(columns, out_dir, "robustness", title or f"Robustness of an open-loop schedule: {samples} "
+                                                            f"engagements, seed {seed}")
 
 
 def _cell(v) -> str:
