@@ -411,6 +411,29 @@ def cmd_refine(args) -> int:
     return 0
 
 
+def cmd_refine_robust(args) -> int:
+    """`evade refine-robust`: the paper's ES with an escape-first fitness over a batch of engagements
+    (docs/robustness.md)."""
+    from evade.experiments.robust_es import RobustESConfig, RobustESError, robust_es
+
+    config = _build(RobustESConfig, args)
+    _log(f"evade refine-robust: G={config.generations}, S={config.candidates}, sigma={config.sigma:g}, "
+         f"{config.engagements} engagements of seed {config.sample_seed}: {args.agent} -> {args.out}")
+    try:
+        result = robust_es(Path(args.out), args.agent, config, log=_log)
+    except RobustESError as err:
+        raise UsageError(str(err)) from err
+    for p in result["paths"]:
+        _log(f"wrote {p}")
+    report = {k: result[k] for k in ("best_escapes", "engagements", "best_mean_velocity_mps", "generations_done")}
+    if args.json:
+        _print_json({**report, "out": args.out})
+    else:
+        for k, v in report.items():
+            print(f"{k}: {v}")
+    return 0
+
+
 def cmd_refine_sweep(args) -> int:
     from evade.experiments.refine import RefineError, refine_sweep_paper, refine_sweep_strategies
     from evade.learners.checkpoint import CheckpointError
@@ -538,6 +561,7 @@ def commands() -> tuple[Command, ...]:
     from evade.engagement.optimize import OptimizeConfig
     from evade.experiments.escapability import EscapabilityConfig
     from evade.experiments.refine import RefineRequest
+    from evade.experiments.robust_es import RobustESConfig
     from evade.learners.ddpg import DDPGConfig
     from evade.learners.ppo import PPOConfig
     from evade.learners.sac import SACConfig
@@ -556,6 +580,9 @@ def commands() -> tuple[Command, ...]:
                 (opt.Evaluate,)),
         Command(("refine",), "refine a trained agent's actor by the paper's evolution strategy (Tables 6-7)",
                 cmd_refine, (RefineRequest, opt.Refine)),
+        Command(("refine-robust",), "the paper's ES made robust: an escape-first fitness over a batch of "
+                                    "engagements of the robustness domain (docs/robustness.md)", cmd_refine_robust,
+                (opt.RefineRobust, RobustESConfig)),
         Command(("refine-sweep",), "Table 6's 12 refinement setups, or the strategies at one budget",
                 cmd_refine_sweep, (opt.RefineSweep, RefineRequest, opt.Refine), frozenset({"strategy"})),
         Command(("compare",), "PPO, SAC and DDPG at equal budgets and seeds: Fig. 9 and a table", cmd_compare,

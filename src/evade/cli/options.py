@@ -139,6 +139,11 @@ class Refine(Out, Json):
 
 
 @dataclass(kw_only=True)
+class RefineRobust(AgentPath, Out, Json):
+    """`evade refine-robust`'s own flags (the search's are RobustESConfig's)."""
+
+
+@dataclass(kw_only=True)
 class RefineSweep(Backend):
     grid: str = "paper"
     """paper (Table 6's 12 setups) or strategies (the evosax strategies beside the elitist search at one

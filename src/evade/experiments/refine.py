@@ -231,7 +231,7 @@ def with_actor(agent, actor):
     return replace(agent, params={**agent.params, "actor": actor})
 
 
-def _save_refined(out: Path, agent, best_actor, summary: dict) -> Path:
+def save_refined(out: Path, agent, best_actor, summary: dict) -> Path:
     """The refined agent in the start's checkpoint format: the start's checkpoint with the actor
     replaced and meta["refined"] added; refined in another scenario than its start's, it records that
     one (`evade evaluate` then flies it there)."""
@@ -371,7 +371,7 @@ def refine(out: Path, request: RefineRequest, chunk: int | None = None, devices:
         "wall_s": round(wall, 2), "evals_per_s": evals / wall if wall else None,
         "chunk": flight.chunk, "devices": flight.devices, "done": True,
     }
-    _save_refined(out, agent, state.best, {k: summary[k] for k in
+    save_refined(out, agent, state.best, {k: summary[k] for k in
                                            ("request", "std", "evaluations", "best_attempt", "successes", "start", "best")}
                   | {"from": str(agent.path)})
     refined = load_agent(out)
