@@ -320,6 +320,34 @@ def test_margin_reward_is_eq_10_with_a_ramp(d, v, crashed, expected):
     assert float(terminal_reward(paper, o, 30.0)) == float(final_reward(rp, o, 30.0))
 
 
+@pytest.mark.parametrize("mode", ["paper", "margin", "lagrange"])
+@pytest.mark.parametrize("d, v, crashed, bonus", [
+    (45.0, 90.0, False, 1000.0),  # an escape: the bonus on top
+    (30.0, 90.0, False, 0.0),  # d = 30 exactly is a capture: no bonus
+    (15.0, 100.0, False, 0.0),
+    (45.0, 90.0, True, 0.0),  # a crash is no escape
+])
+def test_the_escape_bonus_is_paid_to_escapes_only(scenario, mode, d, v, crashed, bonus):
+    """escape_bonus = B adds B to the terminal reward of an escape in every mode, nothing to a capture
+    or a crash; B = 0 is the mode's reward bit for bit. Through a learner's config it reaches the
+    reward the learner trains on (common.training_params)."""
+    from evade.learners.common import training_params
+    from evade.learners.ppo import PPOConfig
+
+    o = _outcome(d, v, crashed)
+    plain = reward_params(final_mode=mode, multiplier=0.3)
+    with_bonus = reward_params(final_mode=mode, multiplier=0.3, escape_bonus=1000.0)
+    assert float(terminal_reward(with_bonus, o, 30.0)) == float(terminal_reward(plain, o, 30.0)) + bonus
+    assert float(terminal_reward(plain, o, 30.0)) == float(terminal_reward(plain._replace(
+        escape_bonus=jnp.asarray(0.0, jnp.float64)), o, 30.0))
+    params = EscapeEnv().default_params(scenario)
+    assert float(training_params(params, PPOConfig(escape_bonus=250.0)).reward.escape_bonus) == 250.0
+    with pytest.raises(ValueError, match="escape_bonus"):
+        reward_params(escape_bonus=-1.0)
+    with pytest.raises(ValueError, match="escape_bonus"):
+        PPOConfig(escape_bonus=float("inf"))
+
+
 def test_margin_reward_has_no_cliff_and_peaks_on_the_margin():
     """Eq. 10 jumps by 10 v at R_c; the margin reward moves at most 10 v / ramp per metre, so across
     R_c it changes by ~1e-5 where eq. 10 changes by 900. Along a frontier that trades 1 m/s per metre

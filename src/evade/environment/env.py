@@ -81,13 +81,14 @@ class RewardParams(NamedTuple):
     margin_m: jnp.ndarray  # the "margin" mode's margin above R_c, m
     ramp_m: jnp.ndarray  # the "margin" mode's ramp of the speed's share, m
     multiplier: jnp.ndarray  # the "lagrange" mode's multiplier on K_v v_E (dimensionless)
+    escape_bonus: jnp.ndarray  # added to the terminal reward of an escape (0: the paper's)
 
 
 def reward_params(
     final_weight: float = 1.0, pe_weight: float = 1.0, pv_weight: float = 1.0, pv_mode: str = "potential",
     speed_gain: float = objective.SPEED_GAIN, prospective_steps: float = 1200.0,
     discount: float = 1.0, final_mode: str = "paper", margin_m: float = 1.0, ramp_m: float = 10.0,
-    multiplier: float = 0.0,
+    multiplier: float = 0.0, escape_bonus: float = 0.0,
 ) -> RewardParams:
     if pv_mode not in PV_MODES:
         raise ValueError(f"pv_mode = {pv_mode!r}; allowed: {', '.join(PV_MODES)}")
@@ -101,10 +102,13 @@ def reward_params(
         raise ValueError(f"discount = {discount!r} must be in (0, 1]")
     if not multiplier >= -1.0:
         raise ValueError(f"multiplier = {multiplier!r} must be >= -1")
+    if not 0.0 <= escape_bonus < float("inf"):
+        raise ValueError(f"escape_bonus = {escape_bonus!r} must be a finite number >= 0")
     f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
     return RewardParams(f(final_weight), f(pe_weight), f(pv_weight), jnp.asarray(PV_MODES[pv_mode], jnp.int32),
                         f(speed_gain), f(prospective_steps), f(discount),
-                        jnp.asarray(FINAL_MODES[final_mode], jnp.int32), f(margin_m), f(ramp_m), f(multiplier))
+                        jnp.asarray(FINAL_MODES[final_mode], jnp.int32), f(margin_m), f(ramp_m), f(multiplier),
+                        f(escape_bonus))
 
 
 
@@ -176,11 +180,13 @@ def final_reward(rp: RewardParams, o: sim.Outcome, capture_radius_m) -> jnp.ndar
 
 def terminal_reward(rp: RewardParams, o: sim.Outcome, capture_radius_m) -> jnp.ndarray:
     """The terminal reward paid to the learner: R_f, the margin reward or the Lagrangian one
-    (FINAL_MODES)."""
+    (FINAL_MODES), plus the escape bonus for an escape (escape-first training over a distribution:
+    the bonus makes a share of escapes worth more than speed; 0, the default, adds nothing)."""
     margin = objective.margin_reward(o, capture_radius_m, rp.margin_m, rp.ramp_m, rp.speed_gain)
     lagrange = objective.lagrangian_reward(o, capture_radius_m, rp.multiplier, rp.speed_gain)
-    return jnp.select([rp.final_mode == FINAL_MARGIN, rp.final_mode == FINAL_LAGRANGE], [margin, lagrange],
+    paid = jnp.select([rp.final_mode == FINAL_MARGIN, rp.final_mode == FINAL_LAGRANGE], [margin, lagrange],
                       final_reward(rp, o, capture_radius_m))
+    return paid + jnp.where(o.escaped, rp.escape_bonus, 0.0)
 
 
 def los_angle_rate_radps(params: EnvParams, state: EngagementState):

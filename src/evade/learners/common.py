@@ -36,7 +36,7 @@ def training_params(env_params: EnvParams, config, multiplier=None) -> EnvParams
     base = env_params.reward
     rp = reward_params(config.final_weight, config.pe_weight, config.pv_weight, config.pv_mode,
                        discount=config.gamma, final_mode=config.final_mode, margin_m=config.margin_m,
-                       ramp_m=config.ramp_m)
+                       ramp_m=config.ramp_m, escape_bonus=config.escape_bonus)
     rp = rp._replace(speed_gain=base.speed_gain,
                      prospective_steps=base.prospective_steps)
     if multiplier is not None:

@@ -79,6 +79,10 @@ class LearnerConfig:
     ramp_m: float = 10.0
     """The margin mode's ramp, m: the speed's share of the reward rises from 0 at R_c + margin_m -
     ramp_m to 1 at R_c + margin_m (a metre short costs ~K_v v / ramp_m)."""
+    escape_bonus: float = 0.0
+    """Added to the terminal reward of every escape (not a crash), beyond the paper (0: eq. 10 alone).
+    Over a distribution of engagements eq. 10 trades 1 % of escapes for about 0.6 m/s of mean speed;
+    a bonus B makes it (10 v + B) / 10 per unit escape rate: escape-first training."""
     lr0: float = field(default=1e-3, compare=False)
     """l_B of eq. 14, l_C = l_B ((S_T - S_E) / S_T)^k (Table 2: 1e-3 or 1e-4)."""
     k: float = field(default=2.0, compare=False)
@@ -114,7 +118,10 @@ class LearnerConfig:
             raise ValueError(f"{n}.margin_m = {self.margin_m!r} must be >= 0")
         if not self.ramp_m > 0.0:
             raise ValueError(f"{n}.ramp_m = {self.ramp_m!r} must be positive")
-        for name in ("final_weight", "pe_weight", "pv_weight", "reward_scale", "margin_m", "ramp_m", "lr0", "k"):
+        if not self.escape_bonus >= 0.0:
+            raise ValueError(f"{n}.escape_bonus = {self.escape_bonus!r} must be >= 0")
+        for name in ("final_weight", "pe_weight", "pv_weight", "reward_scale", "margin_m", "ramp_m", "escape_bonus",
+                     "lr0", "k"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 raise ValueError(f"{n}.{name} = {v!r} must be a number")
