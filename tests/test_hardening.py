@@ -282,3 +282,45 @@ def test_result_files_are_strict_json(tmp_path):
     text = (tmp_path / "r.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == {"median": None, "rows": [[1.0, None]]}
+
+
+# --- the sweep's stall guard (sweep._run_worker) ----------------------------------------------------
+
+_FAKE_WORKER = """
+import sys, time
+from pathlib import Path
+gdir, behaviour = Path(sys.argv[1]), sys.argv[2]
+n = len(list(gdir.glob("attempt-*")))
+(gdir / f"attempt-{n}").write_text("")
+if behaviour == "fail":
+    sys.exit(3)
+if behaviour == "stall" or n == 0:  # stalled: alive, no heartbeat
+    time.sleep(60)
+(gdir / "heartbeat").write_text("beat")
+"""
+
+
+@pytest.mark.parametrize("behaviour, restarts, error", [
+    ("stall-once", 1, None),  # stalls, is killed, the restart finishes
+    ("stall", 2, "stalled 2 times"),  # never beats: killed max_restarts + 1 times, then an error
+    ("fail", 0, "failed (exit 3)"),  # an exit code is reported, not retried
+])
+def test_a_stalled_sweep_worker_is_killed_and_restarted(tmp_path, monkeypatch, behaviour, restarts, error):
+    """A worker with no heartbeat for stall_timeout_s is killed and started again (from its
+    checkpoint, in the real worker), at most max_restarts times; a worker that exits with an error is
+    reported by its exit code. The worker here is a stand-in process that stalls or fails on cue."""
+    import subprocess
+    import sys
+
+    from evade.experiments import sweep
+
+    real = subprocess.Popen
+    monkeypatch.setattr(sweep.subprocess, "Popen", lambda cmd: real([sys.executable, "-c", _FAKE_WORKER, cmd[3], behaviour]))
+    lines = []
+    if error is None:
+        sweep._run_worker(tmp_path, False, stall_timeout_s=1.0, log=lines.append, max_restarts=1)
+    else:
+        with pytest.raises(sweep.SweepError, match=error.replace("(", r"\(").replace(")", r"\)")):
+            sweep._run_worker(tmp_path, False, stall_timeout_s=1.0, log=lines.append, max_restarts=1)
+    assert len(list(tmp_path.glob("attempt-*"))) == restarts + (behaviour != "stall")
+    assert sum("made no progress for 1 s: killed" in x for x in lines) == restarts
