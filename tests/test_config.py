@@ -337,3 +337,11 @@ def test_reproduce_presets_are_typed_and_keep_their_json():
         load_budgets("smoke", overrides=['ppo.configs=[1,"a"]'])
     with pytest.raises(ReproduceError, match="robustness.grid"):
         load_budgets("smoke", overrides=["robustness.grid=[1]"])
+    # The side by side against the optimum may be skipped (0: the smoke preset's), not made negative;
+    # every other number stays positive.
+    assert load_budgets("smoke").robustness.reference_samples == 0 and quick.robustness.reference_samples == 64
+    assert load_budgets("quick", overrides=["robustness.reference_samples=0"]).robustness.reference_samples == 0
+    with pytest.raises(ReproduceError, match="reference_samples = -1 must be 0 or more"):
+        load_budgets("smoke", overrides=["robustness.reference_samples=-1"])
+    with pytest.raises(ReproduceError, match="robustness.samples = 0 must be positive"):
+        load_budgets("smoke", overrides=["robustness.samples=0"])

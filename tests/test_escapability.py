@@ -11,6 +11,7 @@ import csv
 import dataclasses
 import json
 import math
+import shutil
 from pathlib import Path
 
 import jax
@@ -33,6 +34,7 @@ TINY = esc.EscapabilityConfig(starts=2, iterations=(2, 1), block_engagements=2)
 SAMPLES = 3
 """Two blocks, the second one padded."""
 OPTIMUM = Path(__file__).resolve().parents[1] / "docs" / "results" / "optimum" / "optimum_schedule.json"
+AGENT = Path(__file__).resolve().parents[1] / "docs" / "results" / "agents" / "es_table6_best"
 
 
 @pytest.fixture(scope="module")
@@ -296,3 +298,31 @@ def test_cli_robustness_reference_needs_one_agents_sample_and_a_study(tmp_path, 
     assert "--reference measures one agent's sample" in capsys.readouterr().err
     assert main(["robustness", "--agent", str(tmp_path), "--reference", str(tmp_path / "none")]) == 2
     assert "no escapability.csv there" in capsys.readouterr().err
+
+
+def test_the_side_by_side_of_reproduce(study, scenario, tmp_path):
+    """`reference_stage` (the reproduce robustness stage's side by side): the study's blocks in its
+    folder are reused, each entry is flown on the study's engagements and set beside it, and
+    side_by_side.csv carries each entry's numbers. The study's first start is the full pull-up, so
+    the open-loop pull escapes no engagement the study calls not escapable and is nowhere faster than
+    the study's optimum."""
+    out, r = study
+    shutil.copytree(out, tmp_path / "escapability")
+    e = scenario.config.efv
+    pull = Schedule((0.0,), (e.alpha_limit_deg,), (scenario.config.initial.efv_heel_deg,))
+    got = esc.reference_stage(scenario, tmp_path, {"ES": AGENT}, {"full pull-up": pull}, SAMPLES, 1, config=TINY)
+    assert got["study"] == r["summary"]
+    pulled = got["entries"]["full pull-up"]["reference"]
+    assert pulled["escapes_the_reference_missed"] == 0 and pulled["faster_than_the_reference"] == 0
+    assert pulled["escapable_escaped"] == pulled["policy_escapes"]
+    rows = {x["entry"]: x for x in _csv(tmp_path / "side_by_side.csv")}
+    assert list(rows) == ["full pull-up", "ES"]
+    for label, entry in got["entries"].items():
+        flown = _csv(tmp_path / rb.safe_label(label) / "robustness.csv")
+        cols = {c: np.array([float(x[c]) for x in flown]) for c in rb.DRAWN_COLUMNS + ("residual_velocity_mps",)}
+        cols["escaped"] = np.array([x["escaped"] == "True" for x in flown])
+        want = esc.against_reference(cols, tmp_path / "escapability")
+        assert float(rows[label]["escapable escape rate"]) == pytest.approx(want["escapable_escape_rate"])
+        assert rows[label]["escapable escaped"] == f"{want['escapable_escaped']} of {want['escapable']}"
+        assert float(rows[label]["escape rate"]) == pytest.approx(cols["escaped"].mean())
+        assert (tmp_path / rb.safe_label(label) / "reference_heatmap.png").is_file()

@@ -454,3 +454,57 @@ def write_reference(out_dir: Path, summary: dict, title: str) -> list[Path]:
                                         grid["aspect_edges_deg"], grid["escapable_escape_rate"],
                                         grid["residual_velocity_vs_optimum"], grid["escapable"], title))
     return paths
+
+
+# --------------------------------------------------------------------------------------------------
+# Side by side: several policies and manoeuvres against one study (issue 15, part 4).
+
+SIDE_HEADER = ("entry", "escape rate", "escapable escaped", "escapable escape rate", "v_policy / v_optimal",
+               "median residual velocity of escapes (m/s)", "faster than the reference",
+               "escapes the reference missed")
+
+
+def side_by_side(out_dir: Path, entries: dict[str, dict], title: str) -> Path:
+    """side_by_side.{csv,md}: per entry (label -> {"summary": a robustness summary, "reference":
+    `against_reference` of the same rows}) its escape rate and its numbers against the study.
+    Returns the .md path."""
+    rows = []
+    for label, e in entries.items():
+        s, a = e["summary"], e["reference"]
+        rows.append((label, s["escape_rate"], f"{a['escapable_escaped']} of {a['escapable']}",
+                     a["escapable_escape_rate"], a["residual_velocity_vs_optimum"],
+                     s["residual_velocity_median_mps"], a["faster_than_the_reference"],
+                     a["escapes_the_reference_missed"]))
+    return write_table(Path(out_dir) / "side_by_side", SIDE_HEADER, rows, title)[1]
+
+
+def reference_stage(scenario: Scenario, out_dir: Path, agents: dict, schedules: dict[str, Schedule],
+                    samples: int, seed: int = rb.DEFAULT_SEED, config: EscapabilityConfig = CONFIG,
+                    warm_starts: list[Schedule] | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """The study of `samples` engagements (seed `seed`) into out_dir/escapability (`warm_starts`: e.g.
+    the best classical manoeuvre, so that the optimum is at least its flight where that escapes),
+    then every agent (label -> Agent or path, `rb.robustness`) and open-loop schedule
+    (label -> Schedule, `rb.schedule_robustness`) on the same engagements, each into
+    out_dir/<label>/ with its robustness_reference files and heatmap, and side_by_side.{csv,md}.
+    Returns {"study": the study's summary, "entries": {label: {"summary", "reference"}}, "paths"}."""
+    out_dir = Path(out_dir)
+    say = log or (lambda _: None)
+    study = escapability(scenario, out_dir / "escapability", samples, seed, config=config, warm_starts=warm_starts,
+                         log=log)
+    entries, paths = {}, list(study["paths"][1:3])  # the study's summary table
+    flights = [(label, s, True) for label, s in schedules.items()] + [(label, a, False) for label, a in agents.items()]
+    for label, what, is_schedule in flights:
+        sub = out_dir / rb.safe_label(label)
+        if is_schedule:
+            r = rb.schedule_robustness(scenario, what, sub, samples, seed, title=f"{label}: {samples} engagements, "
+                                                                                  f"seed {seed}")
+        else:
+            r = rb.robustness(what, sub, samples, seed)
+        against = against_reference(r["rows"], out_dir / "escapability")
+        paths += write_reference(sub, against, f"{label} against the escapability study")
+        entries[label] = {"summary": r["summary"], "reference": against}
+        say(f"      {label}: escapable escape rate {against['escapable_escape_rate']:.3f}, v_policy / v_optimal "
+            f"{against['residual_velocity_vs_optimum']:.3f}")
+    paths.insert(0, side_by_side(out_dir, entries, f"Side by side on {samples} held-out engagements (seed {seed}): "
+                                                   f"{study['summary']['escapable']} escapable"))
+    return {"study": study["summary"], "entries": entries, "paths": paths}

@@ -115,6 +115,9 @@ class RobustnessBudget(_Section):
     samples: int
     grid: tuple[int, ...]
     """Ranges x aspects of the heatmaps."""
+    reference_samples: int = 0
+    """Engagements (seed 1) of the side by side against the per-engagement optimum (`evade
+    escapability`; docs/robustness.md); 0: none."""
 
     def __post_init__(self):
         if len(self.grid) != 2 or min(self.grid) < 2:
@@ -159,7 +162,7 @@ PRESETS: dict[str, Budgets] = {
         es=ESBudget(setups=(), generations=50, candidates=50, sigma=0.01),
         optimum=OptimumBudget(starts=4, block_steps=(100, 25), iterations=(100, 60), learning_rate=(0.08, 0.04),
                               polish_rounds=5),
-        robustness=RobustnessBudget(steps=1_000_000, num_envs=64, samples=256, grid=(11, 13)),
+        robustness=RobustnessBudget(steps=1_000_000, num_envs=64, samples=256, grid=(11, 13), reference_samples=64),
     ),
     "paper": Budgets(
         ppo=PPOBudget(configs=tuple(range(1, 25)), steps=3_500_000, seeds=1, num_envs=64, rollout_steps=64,
@@ -168,7 +171,8 @@ PRESETS: dict[str, Budgets] = {
         es=ESBudget(setups=tuple(range(1, 13)), generations=200, candidates=200, sigma=0.01),
         optimum=OptimumBudget(starts=32, block_steps=(100, 25, 5, 1), iterations=(120, 80, 60, 60),
                               learning_rate=(0.08, 0.04, 0.02, 0.01), polish_rounds=20),
-        robustness=RobustnessBudget(steps=3_500_000, num_envs=64, samples=1024, grid=(11, 13)),
+        robustness=RobustnessBudget(steps=3_500_000, num_envs=64, samples=1024, grid=(11, 13),
+                                    reference_samples=1024),
     ),
 }
 """Budgets of each preset. smoke: 3-6 minutes on a 2-core machine, the other core idle or busy (the
@@ -176,6 +180,10 @@ tests run it); quick (the default): at most 20 minutes on a 2-core machine, PPO 
 Tables 1-3, 5 and 6 in full. es.setups lists Table 6 setups to run (all 12 for paper); when empty,
 one refinement with generations, candidates and sigma. optimum: the paper preset's are OptimizeConfig's defaults, the others a coarser grid and fewer
 starts, so their optimum is a lower bound on the true one."""
+
+
+ZERO_ALLOWED = frozenset({"robustness.reference_samples"})
+"""Budgets for which 0 means "skip it"; every other number must be positive."""
 
 
 def _type_name(tp) -> str:
@@ -207,8 +215,8 @@ def _check(key: str, value, tp, old, source: str):
         raise ReproduceError(f"{source}: {key} = {value!r} must be {_type_name(tp)} like {old!r}")
     if tp in (int, float) and not _finite(value):
         raise ReproduceError(f"{source}: {key} = {shown_number(value)} must be a finite number")
-    if tp in (int, float) and not value > 0:
-        raise ReproduceError(f"{source}: {key} = {value!r} must be positive")
+    if tp in (int, float) and not (value > 0 or value == 0 and key in ZERO_ALLOWED):
+        raise ReproduceError(f"{source}: {key} = {value!r} must be {'0 or more' if key in ZERO_ALLOWED else 'positive'}")
     return tp(value)
 
 
@@ -468,9 +476,48 @@ def _stage_robustness(scenario: Scenario, out: Path, b: Budgets, log, backend=No
         figs.append(str((sub / "heatmap.png").relative_to(out)))
     head = {row["label"]: {k: row[k] for k in ("escape_rate", "residual_velocity_median_mps")}
             for row in result["rows"]}
-    return {"headline": head, "sections": [("Beyond the paper: robustness on held-out engagements "
-                                            "(paper-style agents against a randomised one)",
-                                            ["robustness/robustness_compare.md"] + figs)]}
+    sections = [("Beyond the paper: robustness on held-out engagements (paper-style agents against a "
+                 "randomised one)", ["robustness/robustness_compare.md"] + figs)]
+    if r.reference_samples:
+        from evade.experiments.escapability import reference_stage
+
+        schedules, warm = _open_loop_entries(scenario, out)
+        log(f"      side by side against the per-engagement optimum: {r.reference_samples} engagements")
+        ref = reference_stage(scenario, rdir / "reference", agents, schedules, r.reference_samples,
+                              warm_starts=warm, log=log)
+        head["reference"] = {label: {k: e["reference"][k] for k in ("escapable_escape_rate",
+                                                                     "residual_velocity_vs_optimum")}
+                             for label, e in ref["entries"].items()}
+        maps = [str(p.relative_to(out)) for p in ref["paths"] if Path(p).suffix == ".png"]
+        sections.append(("Beyond the paper: side by side against the per-engagement optimum "
+                         "(evade escapability)", ["robustness/reference/side_by_side.md"] + maps))
+    return {"headline": head, "sections": sections}
+
+
+def _open_loop_entries(scenario: Scenario, out: Path) -> tuple[dict, list]:
+    """The open-loop entries of the side by side: the full pull-up at t_0 (alpha to its limit at the
+    full rate, heel held) and the optimum stage's best escaping classical manoeuvre (manoeuvres.csv,
+    when that stage ran), which also warm-starts the study."""
+    import csv
+
+    from evade.engagement.schedule import Schedule
+
+    e = scenario.config.efv
+    schedules = {"full pull-up (open loop)": Schedule((0.0,), (e.alpha_limit_deg,),
+                                                      (scenario.config.initial.efv_heel_deg,))}
+    table = out / "optimum" / "manoeuvres.csv"
+    warm = []
+    if table.exists():
+        with open(table) as f:
+            rows = [r for r in csv.DictReader(f) if r["escaped"] == "True" and r["manoeuvre"] != "optimum"]
+        if rows:
+            best = max(rows, key=lambda r: float(r["residual_velocity_mps"]))
+            path = out / "optimum" / "schedules" / f"{best['manoeuvre']}.json"
+            if path.exists():
+                s = Schedule.from_json(path, e.alpha_limit_deg, e.heel_limit_deg)
+                schedules[f"best classical manoeuvre ({best['manoeuvre']}, open loop)"] = s
+                warm.append(s)
+    return schedules, warm
 
 
 STAGE_DIRS = {"ppo_sweep": "ppo_sweep", "sac_ddpg": "comparison", "es_refinement": "es", "optimum": "optimum",

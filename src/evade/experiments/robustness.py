@@ -391,7 +391,7 @@ COMPARE_KEYS = ("label", "agent", "trained_over", "nominal_escaped", "nominal_ev
                 "nominal_residual_velocity_mps") + SUMMARY_KEYS
 
 
-def _safe_label(label: str) -> str:
+def safe_label(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", label) or "agent"
 
 
@@ -421,7 +421,7 @@ def compare_robustness(out_dir: Path, agents: dict[str, str | Path | Agent], sam
                            for label, agent in loaded.items()], log)
     results, table = {}, []
     for (label, agent), columns in zip(loaded.items(), flown):
-        r = _write(columns, out_dir / _safe_label(label), "robustness",
+        r = _write(columns, out_dir / safe_label(label), "robustness",
                    f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
         nominal = evaluate_params(agent.learner, agent.scenario, agent.params, agent.obs_norm)
         s = r["summary"]
