@@ -314,6 +314,14 @@ def test_randomized_run_loads_and_needs_its_domain(agent, scenario, tmp_path):
     assert loaded.domain == Domain() and loaded.learner.env == EscapeEnv()
     for a, b in zip(jax.tree_util.tree_leaves(loaded.params), jax.tree_util.tree_leaves(ts.params)):
         np.testing.assert_array_equal(a, b)
+    # A refined randomised agent (evade refine, refine-robust) keeps its domain: it loads as one.
+    from evade.experiments.refine import save_refined
+
+    save_refined(tmp_path / "refined", loaded, loaded.params["actor"], {"method": "test"})
+    refined = load_agent(tmp_path / "refined")
+    assert refined.domain == Domain() and refined.meta["refined"]["method"] == "test"
+    for a, b in zip(jax.tree_util.tree_leaves(refined.params), jax.tree_util.tree_leaves(ts.params)):
+        np.testing.assert_array_equal(a, b)
     (tmp_path / DOMAIN_FILENAME).write_text("{not json")
     with pytest.raises(ckpt.CheckpointError, match="randomisation domain"):
         load_agent(tmp_path)

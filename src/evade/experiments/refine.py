@@ -249,6 +249,10 @@ def save_refined(out: Path, agent, best_actor, summary: dict) -> Path:
     if moved:
         meta["run"] = {**meta["run"], "scenario": scenario}
     path = ckpt.save(out / ckpt.FILENAME, raw, meta)
+    if agent.domain is not None:  # a randomised agent's state has the randomised environment's structure
+        from evade.learners.registry import write_run_domain
+
+        write_run_domain(out, agent.domain)
     run_json = agent.path.parent / "run.json"
     if run_json.exists() and not moved:
         atomic_write(out / "run.json", run_json.read_text())
