@@ -29,7 +29,6 @@ from evade.engagement import simulate as sim  # noqa: E402
 from evade.engagement.scenario import build_scenario  # noqa: E402
 from evade.engagement.schedule import Schedule  # noqa: E402
 from evade.experiments import escapability as esc  # noqa: E402
-from evade.experiments import robustness as rb  # noqa: E402
 from evade.experiments.tables import write_table  # noqa: E402
 from evade.learners.flight import fly_agent  # noqa: E402
 from evade.learners.registry import load_agent  # noqa: E402
@@ -65,16 +64,13 @@ def main() -> None:
         t0 = time.perf_counter()
         sub = out / re.sub(r"[^A-Za-z0-9]+", "_", label).strip("_").lower()
         if kind == "schedule":
-            schedule = Schedule.from_json(path, e.alpha_limit_deg, e.heel_limit_deg)
-            result = rb.schedule_robustness(scenario, schedule, sub, args.samples, args.seed)
-            nominal = sim.fly(scenario, schedule).outcome
+            what = Schedule.from_json(path, e.alpha_limit_deg, e.heel_limit_deg)
+            nominal = sim.fly(scenario, what).outcome
         else:
-            agent = load_agent(path)
-            result = rb.robustness(agent, sub, args.samples, args.seed)
-            nominal = fly_agent(agent).outcome
-        against = esc.against_reference(result["rows"], ref)
-        esc.write_reference(sub, against, f"{label} against the escapability study {ref}")
-        s = result["summary"]
+            what = load_agent(path)
+            nominal = fly_agent(what).outcome
+        entry = esc.set_beside(scenario, sub, label, what, args.samples, args.seed, ref)
+        s, against = entry["summary"], entry["reference"]
         rows.append((label, f"{kind} {path}", nominal["escaped"], nominal["evasion_distance_m"],
                      nominal["residual_velocity_mps"], s["escape_rate"],
                      f"{against['escapable_escaped']} of {against['escapable']}", against["escapable_escape_rate"],

@@ -478,6 +478,20 @@ def side_by_side(out_dir: Path, entries: dict[str, dict], title: str) -> Path:
     return write_table(Path(out_dir) / "side_by_side", SIDE_HEADER, rows, title)[1]
 
 
+def set_beside(scenario: Scenario, out_dir: Path, label: str, what, samples: int, seed: int, ref_dir: Path) -> dict:
+    """One entry of a side by side: an open-loop Schedule (`rb.schedule_robustness`) or an agent (an
+    Agent or a path, `rb.robustness`) flown on the study's engagements into out_dir, with its
+    robustness_reference files and heatmap. Returns {"summary", "reference", "paths"}."""
+    if isinstance(what, Schedule):
+        r = rb.schedule_robustness(scenario, what, out_dir, samples, seed,
+                                   title=f"{label}: {samples} engagements, seed {seed}")
+    else:
+        r = rb.robustness(what, out_dir, samples, seed)
+    against = against_reference(r["rows"], ref_dir)
+    return {"summary": r["summary"], "reference": against,
+            "paths": write_reference(out_dir, against, f"{label} against the escapability study")}
+
+
 def reference_stage(scenario: Scenario, out_dir: Path, agents: dict, schedules: dict[str, Schedule],
                     samples: int, seed: int = rb.DEFAULT_SEED, config: EscapabilityConfig = CONFIG,
                     warm_starts: list[Schedule] | None = None, log: Callable[[str], None] | None = None) -> dict:
@@ -492,17 +506,11 @@ def reference_stage(scenario: Scenario, out_dir: Path, agents: dict, schedules: 
     study = escapability(scenario, out_dir / "escapability", samples, seed, config=config, warm_starts=warm_starts,
                          log=log)
     entries, paths = {}, list(study["paths"][1:3])  # the study's summary table
-    flights = [(label, s, True) for label, s in schedules.items()] + [(label, a, False) for label, a in agents.items()]
-    for label, what, is_schedule in flights:
-        sub = out_dir / rb.safe_label(label)
-        if is_schedule:
-            r = rb.schedule_robustness(scenario, what, sub, samples, seed, title=f"{label}: {samples} engagements, "
-                                                                                  f"seed {seed}")
-        else:
-            r = rb.robustness(what, sub, samples, seed)
-        against = against_reference(r["rows"], out_dir / "escapability")
-        paths += write_reference(sub, against, f"{label} against the escapability study")
-        entries[label] = {"summary": r["summary"], "reference": against}
+    for label, what in [*schedules.items(), *agents.items()]:
+        entries[label] = set_beside(scenario, out_dir / rb.safe_label(label), label, what, samples, seed,
+                                    out_dir / "escapability")
+        paths += entries[label]["paths"]
+        against = entries[label]["reference"]
         say(f"      {label}: escapable escape rate {against['escapable_escape_rate']:.3f}, v_policy / v_optimal "
             f"{against['residual_velocity_vs_optimum']:.3f}")
     paths.insert(0, side_by_side(out_dir, entries, f"Side by side on {samples} held-out engagements (seed {seed}): "

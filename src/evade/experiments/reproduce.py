@@ -503,8 +503,7 @@ def _open_loop_entries(scenario: Scenario, out: Path) -> tuple[dict, list]:
     from evade.engagement.schedule import Schedule
 
     e = scenario.config.efv
-    schedules = {"full pull-up (open loop)": Schedule((0.0,), (e.alpha_limit_deg,),
-                                                      (scenario.config.initial.efv_heel_deg,))}
+    schedules = {"full pull-up (open loop)": engagements.reference_schedules(scenario)["pull_up"][1]}
     table = out / "optimum" / "manoeuvres.csv"
     warm = []
     if table.exists():
