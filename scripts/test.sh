@@ -12,6 +12,9 @@ EXTRAS="test,sb3,export,distributed${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
 export OMP_NUM_THREADS=1
 # A private compile cache: tests must not depend on what an earlier run left in ~/.cache.
 export EVADE_JAX_CACHE="${EVADE_JAX_CACHE:-$(mktemp -d)}"
+# Every compiled program goes in it, the small ones too: the suite starts ~20 processes (two workers,
+# the sweep's workers, CLI subprocesses, Ray workers), and each would compile them again.
+export EVADE_JAX_CACHE_MIN_COMPILE_S="${EVADE_JAX_CACHE_MIN_COMPILE_S:-0}"
 # Each test's time (setup, call and teardown) goes to a JUnit XML file; scripts/suite_times.py sums it
 # per file (docs/testing.md, "A map of the suite").
 report="${EVADE_TEST_REPORT:-.test-results/junit.xml}"

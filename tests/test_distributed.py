@@ -4,9 +4,10 @@ A robustness study in blocks and a PPO sweep give the local backend's files bit 
 does so although the node running its group is killed (kill -9) mid-training, and its retry on the
 other node resumes from the group checkpoint.
 
-The sweep is test_sweep.py's killed sweep and the agent test_robustness.py's, at the same shapes: the
-session's compile cache (scripts/test.sh) then holds their executables, and the group processes and
-Ray workers here load rather than compile them."""
+The agent is test_robustness.py's, at the same shapes: the session's compile cache (scripts/test.sh)
+then holds its flights' executables, and the Ray workers here load rather than compile them. The
+sweep is the suite's test of a sweep killed in training on the command line (tests/test_reproduce.py
+kills one inside `evade reproduce`)."""
 
 import csv
 import json

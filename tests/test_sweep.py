@@ -1,12 +1,10 @@
 """The PPO sweep: the paper's grid, batched members equal to standalone runs, Table 5 with the paper's
-numbers, the best-agent rule, resume after kill -9, and refusal of a different request."""
+numbers, the best-agent rule, and refusal of a different request. A sweep killed (kill -9) in its
+worker resumes bit for bit: tests/test_reproduce.py kills it inside `evade reproduce` (the local
+backend), tests/test_distributed.py kills the Ray node that runs `evade sweep ppo`'s group."""
 
 import csv
 import json
-import signal
-import subprocess
-import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -231,40 +229,6 @@ def test_rerun_skips_finished_groups_and_refuses_another_request(small_sweep, sc
     assert any("finished earlier" in m for m in logs)
     with pytest.raises(SweepError, match="different sweep"):
         sweep_ppo(out, scenario, replace(TINY, total_steps=2 * TINY.total_steps), grid, seeds=2, log=lambda m: None)
-
-
-def test_a_killed_sweep_resumes_to_the_same_parameters(tmp_path):
-    """kill -9 the worker after its first checkpoint; the rerun resumes from it and ends with the
-    parameters of a sweep that was never stopped (the same compiled chunks from the same state)."""
-    args = ["sweep", "ppo", "--only", "7", "--steps", str(16 * 8 * 16), "--num-envs", "8", "--rollout-steps", "16",
-            "--checkpoint-every", "1"]
-    straight = tmp_path / "straight"
-    assert main(args + ["--out", str(straight)]) == 0
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "evade.cli"] + args + ["--out", str(killed)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    group_ckpt = killed / "groups" / "64x64" / ckpt.FILENAME
-    deadline = time.time() + 300
-    while not group_ckpt.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    import os
-
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert group_ckpt.exists(), "the worker wrote no checkpoint before it was killed"
-    meta, _ = ckpt.read_meta(group_ckpt)
-    assert meta["update"] < 16, "the worker finished before it could be killed"
-    assert not (killed / "groups" / "64x64" / "done.json").exists()
-    assert main(args + ["--out", str(killed)]) == 0
-    # The same state bit for bit; the metadata alike but for the wall time.
-    (meta_a, a), (meta_b, b) = (ckpt.read_meta(d / "runs" / member_name(7, 0) / ckpt.FILENAME) for d in (straight, killed))
-    leaves_a, leaves_b = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    assert len(leaves_a) == len(leaves_b) and all(np.array_equal(x, y) for x, y in zip(leaves_a, leaves_b))
-    assert {k: v for k, v in meta_a.items() if k != "wall_s"} == {k: v for k, v in meta_b.items() if k != "wall_s"}
-    assert meta_b["wall_s"] > 0
-    for name in ("episodes.csv", "evaluations.csv", "best.msgpack"):
-        assert (killed / "runs" / member_name(7, 0) / name).read_bytes() == \
-            (straight / "runs" / member_name(7, 0) / name).read_bytes(), name
 
 
 def test_sweep_cli_rejects_bad_input(tmp_path, capsys):

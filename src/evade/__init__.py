@@ -30,5 +30,14 @@ _cache_dir = os.environ.get("EVADE_JAX_CACHE", os.path.join(os.path.expanduser("
 if _cache_dir.lower() not in ("", "off", "0", "none"):
     # Compiled engagements are kept between processes: a second `evade simulate` skips the compile.
     # EVADE_JAX_CACHE=off disables it; any path moves it.
+    # Only compiles of at least EVADE_JAX_CACHE_MIN_COMPILE_S seconds (default 0.5) are kept; the test
+    # script keeps every one (0), so that the suite's many processes compile each small program once.
+    _min_s = os.environ.get("EVADE_JAX_CACHE_MIN_COMPILE_S", "0.5")
+    try:
+        _min_compile_s = float(_min_s)
+    except ValueError:
+        _min_compile_s = float("nan")
+    if not _min_compile_s >= 0.0 or _min_compile_s == float("inf"):
+        raise ValueError(f"EVADE_JAX_CACHE_MIN_COMPILE_S={_min_s!r}: expected a finite number of seconds >= 0")
     jax.config.update("jax_compilation_cache_dir", _cache_dir)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", _min_compile_s)
