@@ -153,7 +153,8 @@ PRESETS: dict[str, Budgets] = {
         comparison=ComparisonBudget(algos=("sac", "ddpg"), steps=4096),
         es=ESBudget(setups=(), generations=3, candidates=8, sigma=0.01),
         optimum=OptimumBudget(starts=2, block_steps=(100,), iterations=(4,), learning_rate=(0.08,), polish_rounds=0),
-        robustness=RobustnessBudget(steps=16384, num_envs=16, samples=32, grid=(3, 3)),
+        # 10 updates of 16 x 64 steps: one chunk of the training loop (16 updates compiled a second one)
+        robustness=RobustnessBudget(steps=10240, num_envs=16, samples=32, grid=(3, 3)),
     ),
     "quick": Budgets(
         ppo=PPOBudget(configs=(1, 7, 13, 19), steps=2_000_000, seeds=2, num_envs=64, rollout_steps=64,

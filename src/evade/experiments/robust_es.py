@@ -115,13 +115,6 @@ def fly_generation(learner, env, env_params, params, norm, batch: rb.Engagements
     return jax.vmap(one)(jnp.arange(n))
 
 
-@partial(jax.jit, static_argnums=(0, 1))
-def fly_actor(learner, env, env_params, params, norm, batch: rb.Engagements, actor):
-    """One actor through every engagement of `batch` (the start's score)."""
-    return flight.fly_engagements(learner, env, env_params, {**params, "actor": actor}, norm, batch.keys,
-                                  batch.obs, batch.states)
-
-
 def _request(agent_path: Path, config: RobustESConfig) -> dict:
     return {"method": METHOD, "start": str(agent_path), **config.to_dict()}
 
@@ -183,8 +176,8 @@ def robust_es(out: Path, agent_path: str | Path, config: RobustESConfig = Robust
     if resumed is None:
         out.mkdir(parents=True, exist_ok=True)
         best = start.params["actor"]
-        o = jax.device_get(fly_actor(start.learner, env, env_params, start.params, start.obs_norm, batch, best))
-        e, v = scores(np.asarray(o.escaped)[None], np.asarray(o.residual_velocity_mps)[None])
+        o = rb.fly(start, env, env_params, batch)  # the start's score: `evade robustness`'s own flight
+        e, v = scores(o["escaped"][None], o["residual_velocity_mps"][None])
         score = (int(e[0]), float(v[0]))
         record = [{"generation": 0, "candidate_escapes": score[0], "candidate_mean_velocity_mps": score[1],
                    "accepted": True, "best_escapes": score[0], "best_mean_velocity_mps": score[1], "wall_s": 0.0}]
