@@ -17,8 +17,9 @@ cd "$(dirname "$0")/.."
 [ -n "${MUTATION_NO_SETUP:-}" ] || EXTRAS="test,mutation${EXTRAS:+,$EXTRAS}" bash scripts/setup.sh
 export OMP_NUM_THREADS=1
 # One XLA host device per core, as `import evade` asks for: mutmut's fork server imports jax before
-# evade, so evade leaves the device count alone and shard_batch would never split a batch.
-export XLA_FLAGS="${XLA_FLAGS:-} --xla_force_host_platform_device_count=$(nproc)"
+# evade, so evade leaves the device count alone and shard_batch would never split a batch. Not
+# `nproc`: it answers OMP_NUM_THREADS (1, above), and a run with one device let the sharding mutants live.
+export XLA_FLAGS="${XLA_FLAGS:-} --xla_force_host_platform_device_count=$(getconf _NPROCESSORS_ONLN)"
 # A compile cache of its own, keyed by the HLO, so safe across mutants (a mutant's program differs).
 export EVADE_JAX_CACHE="${EVADE_JAX_CACHE:-${TMPDIR:-/tmp}/evade-mutation-jax}"
 CHILDREN="${MUTMUT_CHILDREN:-1}"
