@@ -97,6 +97,26 @@ def test_entry_point_keeps_stdout_pure_and_exit_code(tmp_path):
     assert bad.returncode == 2 and bad.stdout == "" and "evade: error:" in bad.stderr
 
 
+@pytest.mark.parametrize("value, kept", [("0", 0.0), ("1.5", 1.5), ("abc", None), ("-1", None), ("nan", None),
+                                         ("inf", None), ("", None)])
+def test_the_compile_cache_threshold_is_read_and_checked(value, kept):
+    """EVADE_JAX_CACHE_MIN_COMPILE_S sets the shortest compile the cache keeps (seconds, finite, >= 0);
+    anything else is refused with the variable named. This process's cache took it from the
+    environment (scripts/test.sh sets 0)."""
+    import os
+
+    import jax
+
+    if kept is None:
+        with pytest.raises(ValueError, match=f"EVADE_JAX_CACHE_MIN_COMPILE_S={value!r}: expected a finite number"):
+            evade.cache_min_compile_s(value)
+    else:
+        assert evade.cache_min_compile_s(value) == kept
+    if jax.config.jax_compilation_cache_dir:  # the cache is on (EVADE_JAX_CACHE is not "off")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == \
+            evade.cache_min_compile_s(os.environ.get("EVADE_JAX_CACHE_MIN_COMPILE_S", "0.5"))
+
+
 # --- flags built from the config dataclasses (evade.cli.flags) -----------------------------------
 
 import dataclasses  # noqa: E402

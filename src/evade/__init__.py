@@ -26,18 +26,24 @@ import gymnasium  # noqa: E402
 if "evade/Escape-v0" not in gymnasium.registry:
     gymnasium.register("evade/Escape-v0", entry_point="evade.environment.gym:EscapeGymEnv")
 
+
+def cache_min_compile_s(text: str) -> float:
+    """The EVADE_JAX_CACHE_MIN_COMPILE_S value: seconds, finite and >= 0, or a ValueError naming it."""
+    try:
+        seconds = float(text)
+    except ValueError:
+        seconds = float("nan")
+    if not 0.0 <= seconds < float("inf"):
+        raise ValueError(f"EVADE_JAX_CACHE_MIN_COMPILE_S={text!r}: expected a finite number of seconds >= 0")
+    return seconds
+
+
 _cache_dir = os.environ.get("EVADE_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "evade", "jax"))
 if _cache_dir.lower() not in ("", "off", "0", "none"):
     # Compiled engagements are kept between processes: a second `evade simulate` skips the compile.
     # EVADE_JAX_CACHE=off disables it; any path moves it.
     # Only compiles of at least EVADE_JAX_CACHE_MIN_COMPILE_S seconds (default 0.5) are kept; the test
     # script keeps every one (0), so that the suite's many processes compile each small program once.
-    _min_s = os.environ.get("EVADE_JAX_CACHE_MIN_COMPILE_S", "0.5")
-    try:
-        _min_compile_s = float(_min_s)
-    except ValueError:
-        _min_compile_s = float("nan")
-    if not _min_compile_s >= 0.0 or _min_compile_s == float("inf"):
-        raise ValueError(f"EVADE_JAX_CACHE_MIN_COMPILE_S={_min_s!r}: expected a finite number of seconds >= 0")
     jax.config.update("jax_compilation_cache_dir", _cache_dir)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", _min_compile_s)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      cache_min_compile_s(os.environ.get("EVADE_JAX_CACHE_MIN_COMPILE_S", "0.5")))
