@@ -231,7 +231,8 @@ def train_loop(learner, scenario: Scenario, members: list[Member], state_path: P
     Ctrl-C saves the last completed chunk's state (files, then checkpoint) and raises
     TrainingInterrupted. A chunk whose parameters or losses turn non-finite is not saved: NonFiniteError,
     the last good checkpoint kept. `stop_after_updates` ends early (tests of resume); `heartbeat` is
-    touched after the first compile and every checkpoint (the sweep's watchdog reads it); `log` gets
+    touched once the state is ready (a fresh run's compiled init has run; a resume reads only the
+    state's shapes, `jax.eval_shape`) and after every checkpoint (the sweep's watchdog reads it); `log` gets
     one-line notes (a fallback, an extension)."""
     log = log or (lambda msg: None)
     config = learner.config
@@ -240,12 +241,15 @@ def train_loop(learner, scenario: Scenario, members: list[Member], state_path: P
     if batched:
         schedule = LearningRateSchedule(jnp.asarray([m.schedule.lr0 for m in members], jnp.float32),
                             jnp.asarray([m.schedule.k for m in members], jnp.float32))
-        template = init([jax.random.PRNGKey(m.seed) for m in members], env_params, schedule)
+        keys = [jax.random.PRNGKey(m.seed) for m in members]
     else:
         (member,) = members
         schedule = member.schedule
-        template = init(jax.random.PRNGKey(member.seed), env_params, schedule)
-    jax.block_until_ready(template)
+        keys = jax.random.PRNGKey(member.seed)
+    if ckpt.exists(state_path):  # a resume reads only the state's shapes: nothing compiled or run for it
+        template = jax.eval_shape(init, keys, env_params, schedule)
+    else:
+        template = jax.block_until_ready(init(keys, env_params, schedule))
     if heartbeat is not None:
         heartbeat.touch()
 
