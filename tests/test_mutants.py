@@ -358,6 +358,28 @@ def test_terminal_reward_uses_the_rewards_ramp_and_speed_gain():
     assert float(env.terminal_reward(margin, o, 30.0)) == pytest.approx(3180.0, rel=1e-12)
 
 
+def test_terminal_reward_pays_the_multiplier_only_in_the_lagrange_mode():
+    """R_c = 30 m, K_v = 7, mu = 0.25, v = 600 m/s. An escape at 31 m: eq. 10 pays 7 x 600 + 30 =
+    4230, the lagrange mode 4230 + 0.25 x 7 x 600 = 5280. A capture at 20 m: eq. 10 pays 20 / 30 x 30
+    = 20, the lagrange mode 20 + 1050 = 1070. The other modes ignore mu (the margin mode's 3180 as
+    above). A crash at mu = -0.5 is charged -0.5 x 7 x 600 = -2100."""
+    from types import SimpleNamespace
+
+    from evade.environment import env
+
+    def outcome(d, escaped, crashed=False):
+        return SimpleNamespace(evasion_distance_m=jnp.float64(d), residual_velocity_mps=jnp.float64(600.0),
+                               crashed=jnp.asarray(crashed), escaped=jnp.asarray(escaped))
+
+    gains = dict(speed_gain=7.0, margin_m=2.0, ramp_m=4.0, multiplier=0.25)
+    paid = {mode: env.reward_params(final_mode=mode, **gains) for mode in ("paper", "margin", "lagrange")}
+    for mode, escape, capture in (("paper", 4230.0, 20.0), ("margin", 3180.0, 20.0), ("lagrange", 5280.0, 1070.0)):
+        assert float(env.terminal_reward(paid[mode], outcome(31.0, True), 30.0)) == pytest.approx(escape, rel=1e-12)
+        assert float(env.terminal_reward(paid[mode], outcome(20.0, False), 30.0)) == pytest.approx(capture, rel=1e-12)
+    charged = env.reward_params(final_mode="lagrange", **{**gains, "multiplier": -0.5})
+    assert float(env.terminal_reward(charged, outcome(0.0, False, crashed=True), 30.0)) == pytest.approx(-2100.0, rel=1e-12)
+
+
 # --- The closest approach stays inside the step (evade.engagement.simulate.outcome) -----------------
 
 
