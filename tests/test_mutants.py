@@ -362,7 +362,8 @@ def test_terminal_reward_pays_the_multiplier_only_in_the_lagrange_mode():
     """R_c = 30 m, K_v = 7, mu = 0.25, v = 600 m/s. An escape at 31 m: eq. 10 pays 7 x 600 + 30 =
     4230, the lagrange mode 4230 + 0.25 x 7 x 600 = 5280. A capture at 20 m: eq. 10 pays 20 / 30 x 30
     = 20, the lagrange mode 20 + 1050 = 1070. The other modes ignore mu (the margin mode's 3180 as
-    above). A crash at mu = -0.5 is charged -0.5 x 7 x 600 = -2100."""
+    above). A crash is paid min(mu, 0) K_v v: nothing at mu = 0.25, -0.5 x 7 x 600 = -2100 at
+    mu = -0.5."""
     from types import SimpleNamespace
 
     from evade.environment import env
@@ -376,8 +377,10 @@ def test_terminal_reward_pays_the_multiplier_only_in_the_lagrange_mode():
     for mode, escape, capture in (("paper", 4230.0, 20.0), ("margin", 3180.0, 20.0), ("lagrange", 5280.0, 1070.0)):
         assert float(env.terminal_reward(paid[mode], outcome(31.0, True), 30.0)) == pytest.approx(escape, rel=1e-12)
         assert float(env.terminal_reward(paid[mode], outcome(20.0, False), 30.0)) == pytest.approx(capture, rel=1e-12)
+    crash = outcome(0.0, False, crashed=True)
+    assert float(env.terminal_reward(paid["lagrange"], crash, 30.0)) == 0.0
     charged = env.reward_params(final_mode="lagrange", **{**gains, "multiplier": -0.5})
-    assert float(env.terminal_reward(charged, outcome(0.0, False, crashed=True), 30.0)) == pytest.approx(-2100.0, rel=1e-12)
+    assert float(env.terminal_reward(charged, crash, 30.0)) == pytest.approx(-2100.0, rel=1e-12)
 
 
 # --- The closest approach stays inside the step (evade.engagement.simulate.outcome) -----------------
