@@ -14,7 +14,6 @@ numbers).
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from evade.engagement import simulate as sim  # noqa: E402
 from evade.engagement.scenario import build_scenario  # noqa: E402
 from evade.engagement.schedule import Schedule  # noqa: E402
 from evade.experiments import escapability as esc  # noqa: E402
+from evade.experiments import robustness as rb  # noqa: E402
 from evade.experiments.tables import write_table  # noqa: E402
 from evade.learners.flight import fly_agent  # noqa: E402
 from evade.learners.registry import load_agent  # noqa: E402
@@ -62,7 +62,7 @@ def main() -> None:
                                                                               for label, path in args.agent]
     for kind, label, path in entries:
         t0 = time.perf_counter()
-        sub = out / re.sub(r"[^A-Za-z0-9]+", "_", label).strip("_").lower()
+        sub = out / rb.safe_label(label)  # the folder reproduce's side by side gives the same label
         if kind == "schedule":
             what = Schedule.from_json(path, e.alpha_limit_deg, e.heel_limit_deg)
             nominal = sim.fly(scenario, what).outcome
