@@ -488,6 +488,56 @@ def test_rk4_is_fourth_order_on_a_known_solution():
     assert 3.8 < slope < 4.2, f"measured order {slope:.3f}, errors {errors}"
 
 
+def _unrolled(f, y, dt, method):
+    """The textbook RK4 and Heun steps, each stage written out (what integrate.py computed before its
+    stages ran in a scan)."""
+    tm = jax.tree_util.tree_map
+    k1 = f(y)
+    if method == "heun":
+        k2 = f(tm(lambda yi, a: yi + dt * a, y, k1))
+        return tm(lambda yi, a, b: yi + dt / 2.0 * (a + b), y, k1, k2), k1
+    k2 = f(tm(lambda yi, a: yi + 0.5 * dt * a, y, k1))
+    k3 = f(tm(lambda yi, a: yi + 0.5 * dt * a, y, k2))
+    k4 = f(tm(lambda yi, a: yi + dt * a, y, k3))
+    return tm(lambda yi, a, b, c, d: yi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4), k1
+
+
+@pytest.mark.parametrize("method", ["rk4", "heun"])
+def test_scanned_stages_are_the_unrolled_formula(scenario, method):
+    """integrate.py runs the stages after the first in a lax.scan (one traced derivative). Over 300
+    steps of the engagement's dynamics every leaf, k1 included, is the unrolled formula's to
+    rounding: XLA compiles the two forms' arithmetic apart, a few ulps a step (measured on this
+    machine: at most 6e-16 of the leaf's largest component at the engagement's 0.01 s, 3e-14 at the
+    virtual engagement's 0.2 s, where 60 s of flight amplify them). On a float32 pytree with a
+    Python dt the leaves stay float32 and equal the unrolled formula's exactly."""
+    p = scenario.params
+    f = dyn.derivative(p, jnp.radians(jnp.asarray([16.0, 30.0])), jnp.radians(jnp.asarray([-5.0, 12.0])))
+    s = scenario.initial_state
+    y0 = dyn.Kinematics(s.r_e, s.v_e, s.r_p, s.v_p)
+    ours = integrate.INTEGRATORS[method]
+
+    def flight(step, dt):
+        def body(y, _):
+            y, k1 = step(f, y, dt)
+            return y, (y, k1)
+
+        return jax.lax.scan(body, y0, None, 300)[1]
+
+    fly = jax.jit(flight, static_argnums=0)
+    for scale, tol in ((1.0, 4e-15), (20.0, 2e-13)):
+        dt = p.dt_s * scale
+        a, b = fly(ours, dt), fly(lambda f, y, dt: _unrolled(f, y, dt, method), dt)
+        for x, z in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            x, z = np.asarray(x), np.asarray(z)
+            assert np.all(np.abs(x - z) <= tol * np.abs(z).max(axis=-1, keepdims=True))
+        assert float(jnp.linalg.norm(a[0].r_e[-1] - y0.r_e)) > 100.0  # the vehicles moved
+    y32 = {"x": jnp.asarray([1.0, -0.5], jnp.float32), "v": jnp.asarray([0.25, 2.0], jnp.float32)}
+    g = lambda y: {"x": y["v"], "v": -4.0 * y["x"] - 0.3 * y["v"] * y["v"]}  # noqa: E731
+    a, b = ours(g, y32, 0.37), _unrolled(g, y32, 0.37, method)
+    for x, z in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        assert x.dtype == jnp.float32 and np.array_equal(np.asarray(x), np.asarray(z))
+
+
 @pytest.fixture(scope="module")
 def engagement_integrator(scenario):
     """RK4 over the engagement's dynamics with commands held, (dt, n) as data: one compile."""
