@@ -121,14 +121,15 @@ def test_refine_sweep_setups_on_the_cluster_equal_the_local_ones(cluster, agent_
     bit for bit (the wall times aside)."""
     from evade.experiments import refine as rf
 
-    setups = [{"index": 1, "generations": 1, "candidates": 4, "sigma": 0.01},
+    # Both generations of 2 candidates: one compiled block of candidates serves both setups.
+    setups = [{"index": 1, "generations": 2, "candidates": 2, "sigma": 0.01},
               {"index": 9, "generations": 2, "candidates": 2, "sigma": 1.0}]
     monkeypatch.setattr(rf, "paper_setups", lambda: [dict(s) for s in setups])  # read here, on the driver
     args = ["refine-sweep", "--agent", str(agent_dir), "--only", "1,9", "--chunk", "2", "--devices", "1", "--quiet"]
     assert main(args + ["--out", str(tmp_path / "local")]) == 0
     cluster.ready()
     assert main(args + ["--backend", "ray", "--ray-address", cluster.address, "--out", str(tmp_path / "ray")]) == 0
-    for name in ("01-G1-S4-sigma0.01", "09-G2-S2-sigma1"):
+    for name in ("01-G2-S2-sigma0.01", "09-G2-S2-sigma1"):
         rows = [(tmp_path / d / "setups" / name / "attempts.csv").read_text() for d in ("local", "ray")]
         assert rows[0] == rows[1] and len(rows[0].splitlines()) == 1 + 1 + 4, name  # header, start, 4 candidates
     for name in ("table6.csv", "table7.csv"):

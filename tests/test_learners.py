@@ -254,15 +254,16 @@ def test_ppo_learns_to_escape(tmp_path, scenario):
     """PPO learns: without a manoeuvre the EFV is hit (PN nulls every weak manoeuvre: evasion
     distance < 1 m), and the final policy after 360 updates (1,474,560 steps) of the defaults (64x64,
     lr0 1e-3, k 2, seed 0) escapes. Measured here: 50.91 m at 52.20 m/s (docs/training.md, "The final
-    policy"). 360 is a whole number of the loop's 10-update chunks: one compiled chunk, where 1.5M
-    steps (366 updates) compiled a second one for the last 6."""
+    policy"). The loop's chunks are the checkpoint interval: 120 updates, three chunks of one
+    compiled program (1.5M steps, 366 updates, compiled a second one for the last 6; checkpoints
+    every 100 updates, one for the last 60)."""
     from evade.engagement.simulate import fly
     from evade.learners.flight import fly_agent
     from evade.learners.registry import load_agent
 
     assert fly(scenario).outcome["evasion_distance_m"] < 1.0
     config = PPOConfig(arch=(64, 64), total_steps=360 * 4096)
-    result = train_ppo(tmp_path / "learned", scenario, config, 1e-3, 2.0, seed=0, checkpoint_every=100, progress=False)
+    result = train_ppo(tmp_path / "learned", scenario, config, 1e-3, 2.0, seed=0, checkpoint_every=120, progress=False)
     assert int(result["state"].update) == config.num_updates  # the final policy, no selection
     final = fly_agent(load_agent(tmp_path / "learned")).outcome
     assert final["escaped"] and final["evasion_distance_m"] > 30.0 and not final["crashed"], final
