@@ -26,8 +26,9 @@ def _explicit_step(f, y, dt, a, b, d):
     def stage(carry, ab):
         total, k = carry
         a_i, b_i = ab[0], ab[1]
-        # The coefficients in each leaf's type, as the Python floats of the unrolled formula would be.
-        k_i = f(_tree(lambda yi, ki: yi + (a_i * dt).astype(jnp.result_type(ki, dt)) * ki, y, k))
+        # The coefficients in each leaf's dtype (a float32 state stays float32, as it does with the
+        # Python floats of the unrolled formula and a Python dt).
+        k_i = f(_tree(lambda yi, ki: yi + (a_i * dt).astype(ki.dtype) * ki, y, k))
         return (_tree(lambda s, ki: s + b_i.astype(ki.dtype) * ki, total, k_i), k_i), None
 
     (total, _), _ = jax.lax.scan(stage, (k1, k1), jnp.stack([jnp.asarray(a), jnp.asarray(b)], axis=1))
