@@ -31,6 +31,8 @@ from evade.experiments import robustness as rb
 from evade.files import finite_or_none
 
 TINY = esc.EscapabilityConfig(starts=2, iterations=(2, 1), block_engagements=2)
+ONE = dataclasses.replace(TINY, block_engagements=1)
+"""TINY for a study of one engagement: a block of one, no padding engagement flown beside it."""
 SAMPLES = 3
 """Two blocks, the second one padded."""
 OPTIMUM = Path(__file__).resolve().parents[1] / "docs" / "results" / "optimum" / "optimum_schedule.json"
@@ -111,7 +113,7 @@ def test_the_nominal_engagement_reaches_the_best_known_optimum(scenario, tmp_pat
     best = Schedule.from_json(OPTIMUM, e.alpha_limit_deg, e.heel_limit_deg)
     known = sim.fly(scenario, best).outcome
     assert known["escaped"] and known["residual_velocity_mps"] > 70.1
-    r = esc.escapability(scenario, tmp_path, 1, seed=1, domain=Domain.nominal(scenario), config=TINY,
+    r = esc.escapability(scenario, tmp_path, 1, seed=1, domain=Domain.nominal(scenario), config=ONE,
                          warm_starts=[best])
     row = {k: v[0] for k, v in r["rows"].items()}
     assert row["escapable"] and row["optimal_residual_velocity_mps"] >= known["residual_velocity_mps"] - 1e-9
@@ -132,7 +134,7 @@ def test_an_engagement_nobody_escapes_is_reported_so(tmp_path):
     cfg = ScenarioConfig.from_dict({**ScenarioConfig().to_dict(), "simulation": {
         **ScenarioConfig().to_dict()["simulation"], "capture_radius_m": 400.0}})
     scenario = build_scenario(cfg)
-    r = esc.escapability(scenario, tmp_path, 1, seed=1, domain=Domain.nominal(scenario), config=TINY)
+    r = esc.escapability(scenario, tmp_path, 1, seed=1, domain=Domain.nominal(scenario), config=ONE)
     row = {k: v[0] for k, v in r["rows"].items()}
     base = sim.fly(scenario, None).outcome
     assert not row["escapable"] and np.isnan(row["optimal_residual_velocity_mps"]) and row["schedule"] == ""
