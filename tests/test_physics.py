@@ -504,12 +504,13 @@ def _unrolled(f, y, dt, method):
 
 @pytest.mark.parametrize("method", ["rk4", "heun"])
 def test_scanned_stages_are_the_unrolled_formula(scenario, method):
-    """integrate.py runs the stages after the first in a lax.scan (one traced derivative). Over 300
+    """integrate.py runs the stages after the first in a lax.scan (their derivative traced once). Over 300
     steps of the engagement's dynamics every leaf, k1 included, is the unrolled formula's to
     rounding: XLA compiles the two forms' arithmetic apart, a few ulps a step (measured on this
-    machine: at most 6e-16 of the leaf's largest component at the engagement's 0.01 s, 3e-14 at the
-    virtual engagement's 0.2 s, where 60 s of flight amplify them). On a float32 pytree with a
-    Python dt the leaves stay float32 and equal the unrolled formula's exactly."""
+    machine: at most 6e-16 of the leaf's largest component at the engagement's 0.01 s, 3e-14 at
+    a 0.2 s step, twenty of the engagement's (a virtual engagement's long steps), where 60 s of
+    flight amplify them). On a float32 pytree with a Python dt the leaves stay float32 and equal
+    the unrolled formula's exactly."""
     p = scenario.params
     f = dyn.derivative(p, jnp.radians(jnp.asarray([16.0, 30.0])), jnp.radians(jnp.asarray([-5.0, 12.0])))
     s = scenario.initial_state

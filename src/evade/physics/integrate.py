@@ -4,8 +4,9 @@ cost.
 
 Both methods have a Butcher tableau whose only nonzero entries below the diagonal are a_{i,i-1}, so
 stage i is y + a_i dt k_{i-1}, and the step is y + dt/d (b_1 k_1 + ... + b_s k_s). The stages after
-the first run in a `lax.scan`, so the derivative is traced and compiled once, not once per stage: the
-programs that fly an engagement compile up to three times faster. The arithmetic is the unrolled
+the first run in a `lax.scan`, so a step traces the derivative twice (the first stage, and the scan's
+body), not once per stage: the programs that fly an engagement compile two to three times faster
+(benchmarks/bench_integrator.py). The arithmetic is the unrolled
 formula's, in the same order; XLA compiles it apart, so the two agree to rounding, a few ulps a step
 (tests/test_physics.py)."""
 
