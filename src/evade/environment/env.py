@@ -19,6 +19,7 @@ environment, its state and its numbers are the paper's single engagement, unchan
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -272,6 +273,12 @@ class EscapeEnv:
         draw = randomize.draw_episode(jax.random.fold_in(key, 1), params.engagement, params.episode)
         return self.start(jax.random.fold_in(key, 2), params, eng, draw)
 
+    def reset_batch(self, keys, params: EnvParams):
+        """`reset` of each of `keys` (one environment each), compiled on its own and kept per
+        environment: the learners' `init` (run outside jit) shares it with every learner of this
+        environment and batch size."""
+        return _compiled_reset_batch(self)(keys, params)
+
     def start(self, key, params: EnvParams, engagement: EngagementState, draw: randomize.EpisodeDraw):
         """(obs, state) of an episode from a given initial state and draw (an env with a domain; `key`
         draws the first observation's noise). `reset` is this from its own draws."""
@@ -349,3 +356,8 @@ class EscapeEnv:
         nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state_reset, nxt)
         obs = jnp.where(done, obs_reset, obs)
         return obs, nxt, reward, terminated, truncated, info
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled_reset_batch(env: EscapeEnv):
+    return jax.jit(jax.vmap(env.reset, in_axes=(0, None)))

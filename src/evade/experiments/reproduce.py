@@ -354,16 +354,26 @@ def _stage_ppo_sweep(scenario: Scenario, out: Path, b: Budgets, log, backend=Non
 
 
 def _stage_sac_ddpg(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
-    """SAC and DDPG at the comparison budget beside PPO (the sweep's best agent when there is one, else
-    a PPO run at the same budget), with the paper's Fig. 9."""
+    """SAC and DDPG at the comparison budget beside PPO, with the paper's Fig. 9. PPO is the sweep's
+    best agent; when no member escaped (e.g. the smoke preset), its first member stands in, as in the
+    ES and robustness stages (a PPO trained here at the comparison budget would be a fourth network
+    to compile and train for a row that the sweep already has)."""
     from evade.experiments.compare import compare
+    from evade.learners import checkpoint as ckpt
 
-    best = out / "ppo_sweep" / "best"
-    runs = {"ppo": best} if (best / "checkpoint.msgpack").exists() else {}
+    ppo = out / "ppo_sweep" / "best"
+    note = None
+    if not (ppo / ckpt.FILENAME).exists():
+        ppo = out / "ppo_sweep" / "runs" / f"c{min(b.ppo.configs):02d}-s0"
+        note = f"no PPO agent escaped; {ppo.name} stands in for PPO"
+        log(f"      {note}")
     algos = ["ppo"] + [a for a in b.comparison.algos if a != "ppo"]
-    result = compare(out / "comparison", scenario, algos, steps=b.comparison.steps, seed=0, runs=runs, log=log)
+    result = compare(out / "comparison", scenario, algos, steps=b.comparison.steps, seed=0, runs={"ppo": ppo},
+                     log=log)
     head = {r["algo"]: {k: r[k] for k in ("evasion_distance_m", "residual_velocity_mps", "escaped", "wall_s")}
             for r in result["rows"]}
+    if note:
+        head["note"] = note
     return {"headline": head, "sections": [("PPO, SAC and DDPG (Fig. 9)", ["comparison/comparison.md",
                                                                          "comparison/fig9.png"])]}
 

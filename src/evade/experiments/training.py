@@ -134,15 +134,19 @@ def member_state(state, i: int):
 
 @functools.lru_cache(maxsize=8)
 def compiled(learner, batched: bool = False):
-    """The learner's jitted `init` and `train_chunk` (n static), kept per learner configuration so that
+    """The learner's `init` and jitted `train_chunk` (n static), kept per learner configuration so that
     runs of the same configuration in one process (a resume, a comparison, tests) compile once.
+    `init` runs outside jit: what costs in it, each network's initialisation and the environments'
+    reset, is compiled on its own (`networks.init_network`, `EscapeEnv.reset_batch`), so that
+    learners with the same networks or environments share those programs (the rest is a few array
+    operations).
 
     batched: `init` takes a list of member keys and schedules and returns their states stacked on a
     leading member axis; `train_chunk` is vmapped over that axis. Members are initialised one by one:
     a vmapped `init` of a three-layer network never returned on this machine (jax 0.10.2, CPU;
     reproducible in a fresh process, with or without the compile cache; two-layer networks and a
     single init were fine), most likely the batched QR of the orthogonal initialiser."""
-    init_one = jax.jit(learner.init)
+    init_one = learner.init  # outside jit: its networks and reset are compiled on their own (shared)
     chunk_one = jax.jit(learner.train_chunk, static_argnums=3)
     if not batched:
         return init_one, chunk_one

@@ -15,7 +15,7 @@ from typing import ClassVar, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-
+from evade.learners.networks import MLP, init_network
 from evade.learners.networks import MLP
 from evade.learners.offpolicy import OffPolicy, OffPolicyConfig, QCritics, adam_step, polyak
 from evade.learners.replay import Batch
@@ -90,7 +90,7 @@ class DDPG(OffPolicy):
 
     def init_params(self, key):
         k_actor, k_critic = jax.random.split(key)
-        actor = self.actor.init(k_actor, jnp.zeros((self.env.obs_size,), jnp.float32))
+        actor = init_network(self.actor, k_actor, jnp.zeros((self.env.obs_size,), jnp.float32))
         critic = self.critics.init(k_critic, self.env.obs_size, self.env.num_actions)
         params = {"actor": actor, "critic": critic, "target_actor": actor, "target_critic": critic}
         return params

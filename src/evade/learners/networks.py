@@ -8,9 +8,11 @@ Parameters are float32 (evade turns on JAX's x64 for the physics; networks choos
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 PAPER_ARCHITECTURES = ((64, 64), (128, 128), (256, 256), (64, 64, 64), (128, 128, 128), (256, 256, 256))
@@ -26,6 +28,20 @@ def parse_arch(text: str) -> tuple[int, ...]:
     if not sizes or any(s < 1 or s > 4096 for s in sizes):
         raise ValueError(f"--arch {text!r}: each layer size must be between 1 and 4096")
     return sizes
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_init(module: nn.Module):
+    return jax.jit(module.init)
+
+
+def init_network(module: nn.Module, key, x):
+    """`module.init(key, x)`, compiled on its own and kept per module (flax modules compare by their
+    fields). The learners' `init` runs outside jit and calls this for each network, so learners with
+    the same network, in one process or (through the compile cache) in several, share its program:
+    a network's initialisation (the orthogonal initialiser's normal draws and QR) took about 1.7 s to
+    compile, a learner's whole `init` compiled as one program 4-5 s (docs/testing.md)."""
+    return _compiled_init(module)(key, x)
 
 
 class MLP(nn.Module):

@@ -27,7 +27,7 @@ from evade.environment.env import EnvParams, EnvState, EscapeEnv
 from evade.learners import replay
 from evade.learners.common import LearningRateSchedule, learning_rate, training_params
 from evade.learners.config import LearnerConfig
-from evade.learners.networks import Critic
+from evade.learners.networks import Critic, init_network
 
 
 @dataclass(frozen=True)
@@ -137,7 +137,7 @@ class QCritics:
         # One by one, then stacked (bitwise the vmapped init, measured): a vmapped init of a 3-layer
         # network was seen to hang in jax 0.10.2 on CPU (evade.experiments.sweep).
         dummy = jnp.zeros((obs_size + action_size,), jnp.float32)
-        inits = [self.net.init(k, dummy) for k in jax.random.split(key, self.n)]
+        inits = [init_network(self.net, k, dummy) for k in jax.random.split(key, self.n)]
         return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *inits)
 
     def __call__(self, params, obs, action):
@@ -174,7 +174,7 @@ class OffPolicy:
         k_params, k_env, key = jax.random.split(key, 3)
         params = self.init_params(k_params)
         opt_state = {name: ADAM.init(params[name]) for name in self.trained}
-        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_env, c.num_envs), env_params)
+        obs, env_state = self.env.reset_batch(jax.random.split(k_env, c.num_envs), env_params)
         buffer = replay.init(c.buffer_size, self.env.obs_size, self.env.num_actions)
         noise = jnp.zeros((c.num_envs, self.env.num_actions), jnp.float32)
         zero = jnp.zeros((), jnp.int32)

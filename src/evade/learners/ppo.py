@@ -19,7 +19,7 @@ from evade.environment.env import EnvParams, EnvState, EscapeEnv
 from evade.learners import flight
 from evade.learners.common import LearningRateSchedule, learning_rate, training_params
 from evade.learners.config import LearnerConfig
-from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob
+from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob, init_network
 
 __all__ = ["PPO", "PPOConfig", "LearningRateSchedule", "learning_rate", "ObsNorm", "TrainState", "Transition",
            "approx_kl", "clip_fraction", "explained_variance"]
@@ -267,12 +267,13 @@ class PPO:
         c = self.config
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         dummy = jnp.zeros((self.env.obs_size,), jnp.float32)
-        params = {"actor": self.actor.init(k_actor, dummy), "critic": self.critic.init(k_critic, dummy)}
+        params = {"actor": init_network(self.actor, k_actor, dummy),
+                  "critic": init_network(self.critic, k_critic, dummy)}
         opt_state = self.optimizer(schedule).init(params)
         if self.lagrangian:
             mu = jnp.asarray(c.lagrange_init, jnp.float32)
             params = {**params, "multiplier": mu, "multiplier_integral": mu}
-        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_env, c.num_envs), env_params)
+        obs, env_state = self.env.reset_batch(jax.random.split(k_env, c.num_envs), env_params)
         norm = ObsNorm(jnp.zeros(self.env.obs_size, jnp.float32), jnp.ones(self.env.obs_size, jnp.float32),
                        jnp.asarray(1e-4, jnp.float32))
         zero = jnp.zeros((), jnp.int32)

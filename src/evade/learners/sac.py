@@ -15,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from evade.learners.networks import MLP
+from evade.learners.networks import MLP, init_network
 from evade.learners.offpolicy import OffPolicy, OffPolicyConfig, QCritics, adam_step, polyak
 from evade.learners.replay import Batch
 
@@ -103,7 +103,7 @@ class SAC(OffPolicy):
         k_actor, k_critic = jax.random.split(key)
         critic = self.critics.init(k_critic, self.env.obs_size, self.env.num_actions)
         params = {
-            "actor": self.actor.init(k_actor, jnp.zeros((self.env.obs_size,), jnp.float32)),
+            "actor": init_network(self.actor, k_actor, jnp.zeros((self.env.obs_size,), jnp.float32)),
             "critic": critic,
             "target_critic": critic,
             "log_alpha": jnp.log(jnp.asarray(self.config.init_alpha, jnp.float32)),
