@@ -55,8 +55,8 @@ def synthetic_agent():
     scenario = build_scenario()
     env = EscapeEnv()
     learner = PPO(PPOConfig(arch=(256, 256, 256)), env)
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), env.default_params(scenario),
-                               LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0)))
+    ts = learner.init(jax.random.PRNGKey(0), env.default_params(scenario),
+                      LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0)))
     out = ts.params["actor"]["params"]["MLP_0"]["Dense_3"]
     out["bias"] = jnp.asarray(CONSTANT_ACTION, jnp.float32)
     return Agent(learner, ts.params, ts.obs_norm, scenario, {}, Path("synthetic"))

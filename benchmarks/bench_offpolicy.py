@@ -56,7 +56,7 @@ def ours(scenario, algo: str, steps: int) -> dict:
     learner = cls(config, env)
     params = env.default_params(scenario)
     schedule = LearningRateSchedule(jnp.float32(LR[algo]), jnp.float32(0.0))
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), params, schedule)
+    ts = learner.init(jax.random.PRNGKey(0), params, schedule)
     chunk = jax.jit(learner.train_chunk, static_argnums=3)
     t0 = time.perf_counter()
     jax.block_until_ready(chunk(ts, params, schedule, 1))  # compile (state discarded)

@@ -45,7 +45,7 @@ def ours(scenario, arch, steps: int, chunk_updates: int) -> dict:
     learner = PPO(config, env)
     params = env.default_params(scenario)
     schedule = LearningRateSchedule(jnp.float32(LR0), jnp.float32(K))
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), params, schedule)
+    ts = learner.init(jax.random.PRNGKey(0), params, schedule)
     chunk = jax.jit(learner.train_chunk, static_argnums=3)
     t0 = time.perf_counter()
     jax.block_until_ready(chunk(ts, params, schedule, chunk_updates))  # compile (state discarded)

@@ -65,8 +65,8 @@ def agent_dir(tmp_path_factory):
     """An untrained 16x16 PPO agent saved as a run (test_robustness.py's: the flight is under test)."""
     scenario = build_scenario()
     learner = PPO(PPOConfig(arch=(16, 16), num_envs=2, rollout_steps=8, total_steps=16), EscapeEnv())
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), EscapeEnv().default_params(scenario),
-                               LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0)))
+    ts = learner.init(jax.random.PRNGKey(0), EscapeEnv().default_params(scenario),
+                      LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0)))
     path = tmp_path_factory.mktemp("agent") / ckpt.FILENAME
     ckpt.save(path, ts, {"run": {"algo": "ppo", "config": learner.config.to_dict(), "lr0": 1e-3, "k": 2.0, "seed": 0,
                                  "scenario": scenario.config.to_dict()}})

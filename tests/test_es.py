@@ -43,7 +43,7 @@ def start(tmp_path_factory):
     env = EscapeEnv()
     learner = PPO(CONFIG, env)
     schedule = LearningRateSchedule(jnp.float32(1e-3), jnp.float32(2.0))
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), env.default_params(scenario), schedule)
+    ts = learner.init(jax.random.PRNGKey(0), env.default_params(scenario), schedule)
     out_layer = ts.params["actor"]["params"]["MLP_0"]["Dense_2"]
     out_layer["kernel"] = jnp.zeros_like(out_layer["kernel"])
     out_layer["bias"] = jnp.asarray(CONSTANT_ACTION, jnp.float32)

@@ -177,7 +177,7 @@ def start(tmp_path_factory, scenario):
     (0.54, 0) of the alpha and heel rates, as `evade train ppo` checkpoints it."""
     env = EscapeEnv()
     learner = PPO(PPO_TINY, env)
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), env.default_params(scenario), SCHEDULE)
+    ts = learner.init(jax.random.PRNGKey(0), env.default_params(scenario), SCHEDULE)
     out_layer = ts.params["actor"]["params"]["MLP_0"]["Dense_2"]
     out_layer["kernel"] = jnp.zeros_like(out_layer["kernel"])
     out_layer["bias"] = jnp.asarray((0.54, 0.0), jnp.float32)

@@ -163,7 +163,7 @@ def agent(scenario, tmp_path_factory):
     is under test."""
     learner = PPO(PPOConfig(arch=(16, 16), num_envs=2, rollout_steps=8, total_steps=16), EscapeEnv())
     schedule = LRSchedule(jnp.float32(1e-3), jnp.float32(2.0))
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), EscapeEnv().default_params(scenario), schedule)
+    ts = learner.init(jax.random.PRNGKey(0), EscapeEnv().default_params(scenario), schedule)
     path = tmp_path_factory.mktemp("agent") / ckpt.FILENAME
     meta = {"run": {"algo": "ppo", "config": learner.config.to_dict(), "lr0": 1e-3, "k": 2.0, "seed": 0,
                     "scenario": scenario.config.to_dict()}}
@@ -305,7 +305,7 @@ def test_randomized_run_loads_and_needs_its_domain(agent, scenario, tmp_path):
     env = EscapeEnv(domain=Domain())
     learner = PPO(agent.learner.config, env)
     schedule = LRSchedule(jnp.float32(1e-3), jnp.float32(2.0))
-    ts = jax.jit(learner.init)(jax.random.PRNGKey(0), env.default_params(scenario), schedule)
+    ts = learner.init(jax.random.PRNGKey(0), env.default_params(scenario), schedule)
     ckpt.save(tmp_path / ckpt.FILENAME, ts, agent.meta)
     with pytest.raises(ckpt.CheckpointError, match="different structure"):
         load_agent(tmp_path)
