@@ -108,3 +108,36 @@ def test_a_resume_is_the_uninterrupted_search(search, tmp_path):
     (tmp_path / "busy" / "x.txt").write_text("keep")
     assert main(["refine-robust", "--agent", str(START), "--out", str(tmp_path / "busy"), "--engagements", "4"]) == 2
     assert (tmp_path / "busy" / "x.txt").read_text() == "keep"
+
+
+def test_a_fresh_sample_every_generation(search, tmp_path):
+    """resample_every 1: generation 1 flies window 0, the fixed search's sample (the same record);
+    generation 2 flies window 1, engagements 4-7 of `evade robustness --samples 8 --seed 11`'s, on
+    which the best so far after generation 1 is scored again before the never-worse rule compares
+    with it. A resume across the change of window is the straight search, bit for bit."""
+    _, fixed = search
+    config = res.RobustESConfig(**{**TINY.to_dict(), "resample_every": 1})
+    assert [config.window(g) for g in range(4)] == [0, 0, 1, 2] and TINY.window(5) == 0
+    r = res.robust_es(tmp_path / "fresh", START, config)
+    rec = r["record"]
+    strip = lambda rec: [{k: v for k, v in x.items() if k != "wall_s"} for x in rec]  # noqa: E731
+    assert [x["window"] for x in rec] == [0, 0, 1]
+    assert strip(rec[:2]) == strip(fixed["record"][:2])
+    start = load_agent(START)
+    env, params = rb.environment(Domain(), start.scenario)
+    eight, window1 = rb.sample(env, params, 8, 11), config.sample(env, params, 1)
+    np.testing.assert_array_equal(np.asarray(window1.keys), np.asarray(eight.keys)[4:])
+    np.testing.assert_array_equal(np.asarray(window1.obs), np.asarray(eight.obs)[4:])
+    part = tmp_path / "part"
+    res.robust_es(part, START, res.RobustESConfig(**{**config.to_dict(), "generations": 1}))
+    o = rb.fly(load_agent(part), env, params, window1)  # the best after generation 1, on window 1
+    e, m = res.scores(o["escaped"][None], o["residual_velocity_mps"][None])
+    before, b = (int(e[0]), float(m[0])), rec[2]
+    cand = (b["candidate_escapes"], b["candidate_mean_velocity_mps"])
+    assert b["accepted"] == res.better(cand, before)
+    assert (b["best_escapes"], b["best_mean_velocity_mps"]) == (cand if b["accepted"] else before)
+    again = res.robust_es(part, START, config)
+    assert strip(again["record"]) == strip(rec)
+    with pytest.raises(ValueError, match="resample_every"):
+        res.RobustESConfig(resample_every=-1)
+    assert "resample_every" not in TINY.to_dict()  # the fixed search's request is the one it always was

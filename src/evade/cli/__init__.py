@@ -418,7 +418,9 @@ def cmd_refine_robust(args) -> int:
 
     config = _build(RobustESConfig, args)
     _log(f"evade refine-robust: G={config.generations}, S={config.candidates}, sigma={config.sigma:g}, "
-         f"{config.engagements} engagements of seed {config.sample_seed}: {args.agent} -> {args.out}")
+         f"{config.engagements} engagements of seed {config.sample_seed}"
+         f"{f', the next ones every {config.resample_every} generations' if config.resample_every else ''}: "
+         f"{args.agent} -> {args.out}")
     try:
         result = robust_es(Path(args.out), args.agent, config, log=_log)
     except RobustESError as err:

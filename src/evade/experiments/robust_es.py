@@ -12,6 +12,14 @@ of the residual velocity of its escapes (0 for a failure). The best candidate of
 replaces the best so far only when its score is higher (the paper's rule, "generation"), so the
 score never falls and the training sample's escape count never drops.
 
+With `resample_every` K > 0 the training engagements change every K generations: generations
+(w K + 1)..(w + 1) K fly window w, engagements w M..(w + 1) M - 1 of `evade robustness --samples
+(w + 1) M --seed S` (fresh engagements of the same seed, so still none of a held-out study's). When a
+window opens, the best so far is scored again on it (`evade robustness`'s flight) and the
+generations that follow must beat that score: the never-worse rule holds within a window, and a
+perturbation that only fits one set of engagements is tested on the next. 0 (the default) keeps one
+sample throughout, bit for bit the fixed-sample search.
+
 Written to --out after every generation: `checkpoint.msgpack` (the best actor in the start's
 checkpoint format, `meta["refined"]` holding the request, the generations done and the per-generation
 record), `run.json`, `robust_es.csv`/`.md` (per generation: the best candidate's and the best-so-far's
@@ -44,8 +52,8 @@ from evade.learners.registry import Agent, load_agent
 
 METHOD = "robust_es"
 
-HISTORY_COLUMNS = ("generation", "candidate_escapes", "candidate_mean_velocity_mps", "accepted", "best_escapes",
-                   "best_mean_velocity_mps", "wall_s")
+HISTORY_COLUMNS = ("generation", "window", "candidate_escapes", "candidate_mean_velocity_mps", "accepted",
+                   "best_escapes", "best_mean_velocity_mps", "wall_s")
 
 
 class RobustESError(ValueError):
@@ -68,6 +76,9 @@ class RobustESConfig:
     """Seed of the training sample (hold out the seeds you judge on: 1 and 7 in docs/robustness.md)."""
     seed: int = 0
     """Seed of the perturbations."""
+    resample_every: int = 0
+    """Generations per training sample: every K generations the next M engagements of the seed's
+    sample replace them and the best so far is scored again (module docstring); 0: one sample."""
 
     def __post_init__(self):
         for name in ("generations", "candidates", "engagements"):
@@ -76,13 +87,28 @@ class RobustESConfig:
                 raise ValueError(f"{name} = {v!r} must be a positive integer")
         if not (isinstance(self.sigma, (int, float)) and np.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"sigma = {self.sigma!r} must be a positive number")
+        r = self.resample_every
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ValueError(f"resample_every = {r!r} must be a whole number >= 0 (0: one training sample)")
         for name in ("sample_seed", "seed"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2 ** 31:
                 raise ValueError(f"{name} = {v!r} must be a whole number in [0, 2^31)")
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if not self.resample_every:  # the fixed-sample request of the searches made before the option
+            del d["resample_every"]
+        return d
+
+    def window(self, generation: int) -> int:
+        """The training sample's window that generation g (>= 1; 0 is the start) flies."""
+        return (max(generation, 1) - 1) // self.resample_every if self.resample_every else 0
+
+    def sample(self, env, env_params, window: int) -> rb.Engagements:
+        """Window w's engagements: w M..(w + 1) M - 1 of the seed's sample."""
+        m = self.engagements
+        return rb.sample(env, env_params, (window + 1) * m, self.sample_seed, window * m, (window + 1) * m)
 
 
 def better(a: tuple[int, float], b: tuple[int, float]) -> bool:
@@ -115,6 +141,13 @@ def fly_generation(learner, env, env_params, params, norm, batch: rb.Engagements
     return jax.vmap(one)(jnp.arange(n))
 
 
+def _score(agent: Agent, env, env_params, batch: rb.Engagements) -> tuple[int, float]:
+    """An agent's score on a batch of engagements, flown as `evade robustness` flies it."""
+    o = rb.fly(agent, env, env_params, batch)
+    e, v = scores(o["escaped"][None], o["residual_velocity_mps"][None])
+    return int(e[0]), float(v[0])
+
+
 def _request(agent_path: Path, config: RobustESConfig) -> dict:
     return {"method": METHOD, "start": str(agent_path), **config.to_dict()}
 
@@ -143,15 +176,21 @@ def _resume(out: Path, request: dict, start: Agent):
     return saved.params["actor"], (int(refined["best_escapes"]), float(refined["best_mean_velocity_mps"])), record
 
 
+def _windows(request: dict) -> str:
+    k = request.get("resample_every", 0)
+    return f", the next {request['engagements']} every {k} generations" if k else ""
+
+
 def _write(out: Path, start: Agent, actor, request: dict, score, record: list[dict]) -> list[Path]:
     summary = {"method": METHOD, "request": request, "generations_done": len(record) - 1,
                "best_escapes": int(score[0]), "best_mean_velocity_mps": float(score[1]),
                "engagements": request["engagements"], "record": record}
     save_refined(out, start, actor, summary)
-    rows = [tuple(r[c] for c in HISTORY_COLUMNS) for r in record]
+    rows = [tuple(r.get(c, 0) if c == "window" else r[c] for c in HISTORY_COLUMNS) for r in record]
     paths = list(write_table(out / "robust_es", HISTORY_COLUMNS, rows,
                              f"Robust ES from {request['start']}: {request['engagements']} engagements of seed "
-                             f"{request['sample_seed']}, escapes then mean velocity (generation 0: the start)"))
+                             f"{request['sample_seed']}{_windows(request)}, escapes then mean velocity "
+                             f"(generation 0: the start)"))
     paths.append(write_json(out / "robust_es.json", {k: v for k, v in summary.items() if k != "record"}))
     return paths
 
@@ -170,16 +209,13 @@ def robust_es(out: Path, agent_path: str | Path, config: RobustESConfig = Robust
         raise RobustESError(f"{agent_path}: a {start.algo} agent; the robust search refines PPO actors")
     request = _request(Path(agent_path), config)
     env, env_params = rb.environment(Domain(), start.scenario)
-    batch = rb.sample(env, env_params, config.engagements, config.sample_seed)
     std = es.std_from_sigma(config.sigma)
     resumed = _resume(out, request, start)
     if resumed is None:
         out.mkdir(parents=True, exist_ok=True)
         best = start.params["actor"]
-        o = rb.fly(start, env, env_params, batch)  # the start's score: `evade robustness`'s own flight
-        e, v = scores(o["escaped"][None], o["residual_velocity_mps"][None])
-        score = (int(e[0]), float(v[0]))
-        record = [{"generation": 0, "candidate_escapes": score[0], "candidate_mean_velocity_mps": score[1],
+        score = _score(start, env, env_params, config.sample(env, env_params, 0))
+        record = [{"generation": 0, "window": 0, "candidate_escapes": score[0], "candidate_mean_velocity_mps": score[1],
                    "accepted": True, "best_escapes": score[0], "best_mean_velocity_mps": score[1], "wall_s": 0.0}]
         paths = _write(out, start, best, request, score, record)
     else:
@@ -189,7 +225,16 @@ def robust_es(out: Path, agent_path: str | Path, config: RobustESConfig = Robust
     key0 = jax.random.PRNGKey(config.seed)
     t0 = time.time()
     first = len(record)
+    window = record[-1].get("window", 0)
+    batch = config.sample(env, env_params, window)
     for g in range(first, config.generations + 1):
+        if config.window(g) != window:  # a fresh training sample: the best so far is scored on it first
+            window = config.window(g)
+            batch = config.sample(env, env_params, window)
+            old, score = score, _score(with_actor(start, best), env, env_params, batch)
+            log(f"robust ES generation {g}: window {window} (engagements {window * config.engagements}-"
+                f"{(window + 1) * config.engagements - 1}); the best so far {old[0]}/{config.engagements} at "
+                f"{old[1]:.2f} m/s there, {score[0]}/{config.engagements} at {score[1]:.2f} m/s here")
         actors, o = fly_generation(start.learner, env, env_params, start.params, start.obs_norm, batch, best,
                                    jax.random.fold_in(key0, g), std, config.candidates)
         o = jax.device_get(o)
@@ -201,7 +246,7 @@ def robust_es(out: Path, agent_path: str | Path, config: RobustESConfig = Robust
             best, score = jax.tree_util.tree_map(lambda x: x[i], actors), cand  # the actor flown
         done = g - first + 1
         wall = time.time() - t0
-        record.append({"generation": g, "candidate_escapes": cand[0], "candidate_mean_velocity_mps": cand[1],
+        record.append({"generation": g, "window": window, "candidate_escapes": cand[0], "candidate_mean_velocity_mps": cand[1],
                        "accepted": accepted, "best_escapes": score[0], "best_mean_velocity_mps": score[1],
                        "wall_s": round(wall, 2)})
         paths = _write(out, start, best, request, score, record)
