@@ -215,8 +215,9 @@ def robust_es(out: Path, agent_path: str | Path, config: RobustESConfig = Robust
         out.mkdir(parents=True, exist_ok=True)
         best = start.params["actor"]
         score = _score(start, env, env_params, config.sample(env, env_params, 0))
-        record = [{"generation": 0, "window": 0, "candidate_escapes": score[0], "candidate_mean_velocity_mps": score[1],
-                   "accepted": True, "best_escapes": score[0], "best_mean_velocity_mps": score[1], "wall_s": 0.0}]
+        record = [{"generation": 0, "window": 0, "candidate_escapes": score[0],
+                   "candidate_mean_velocity_mps": score[1], "accepted": True, "best_escapes": score[0],
+                   "best_mean_velocity_mps": score[1], "wall_s": 0.0}]
         paths = _write(out, start, best, request, score, record)
     else:
         best, score, record = resumed
@@ -246,9 +247,9 @@ def robust_es(out: Path, agent_path: str | Path, config: RobustESConfig = Robust
             best, score = jax.tree_util.tree_map(lambda x: x[i], actors), cand  # the actor flown
         done = g - first + 1
         wall = time.time() - t0
-        record.append({"generation": g, "window": window, "candidate_escapes": cand[0], "candidate_mean_velocity_mps": cand[1],
-                       "accepted": accepted, "best_escapes": score[0], "best_mean_velocity_mps": score[1],
-                       "wall_s": round(wall, 2)})
+        record.append({"generation": g, "window": window, "candidate_escapes": cand[0],
+                       "candidate_mean_velocity_mps": cand[1], "accepted": accepted, "best_escapes": score[0],
+                       "best_mean_velocity_mps": score[1], "wall_s": round(wall, 2)})
         paths = _write(out, start, best, request, score, record)
         eta = wall / done * (config.generations - g)
         log(f"robust ES generation {g}/{config.generations}: best candidate {cand[0]}/{config.engagements} "

@@ -15,8 +15,8 @@ from typing import ClassVar, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
 from evade.learners.networks import MLP, init_network
-from evade.learners.networks import MLP
 from evade.learners.offpolicy import OffPolicy, OffPolicyConfig, QCritics, adam_step, polyak
 from evade.learners.replay import Batch
 
