@@ -180,7 +180,7 @@ def test_zero_width_sample_is_the_nominal_engagement(agent, scenario):
     env = EscapeEnv()
     params = env.default_params(scenario)
     keys = rb.sample_keys(3, N_SAMPLES)
-    obs, states = rb._resets(env, keys, params)
+    obs, states = env.reset_batch(keys, params)
     plain = flight.fly_engagements(agent.learner, env, params, agent.params, agent.obs_norm, keys, obs, states)
     for k, v in plain._asdict().items():
         np.testing.assert_array_equal(o[k], np.asarray(v), err_msg=k)

@@ -71,7 +71,7 @@ def _compiled(core: EscapeEnv, lookahead: bool, batched: bool):
     if not lookahead:
         step = functools.partial(lambda f, key, state, action, params, refresh: f(key, state, action, params, False), step)
     if batched:
-        return jax.jit(jax.vmap(core.reset, in_axes=(0, None))), jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None, None)))
+        return core.reset_batch, jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None, None)))
     return jax.jit(core.reset), jax.jit(step)
 
 

@@ -353,19 +353,28 @@ def _stage_ppo_sweep(scenario: Scenario, out: Path, b: Budgets, log, backend=Non
                                            ("PPO training curves (Fig. 9, PPO)", ["ppo_sweep/training_curves.png"])]}
 
 
+def _sweep_agent(out: Path, b: Budgets) -> tuple[Path, bool]:
+    """The PPO agent the stages after the sweep start from, and whether it escapes: the sweep's best
+    (`ppo_sweep/best`, an escaping final policy) or, when no member escaped (e.g. the smoke preset),
+    its first member (the lowest configuration, seed 0), which stands in for it."""
+    from evade.learners import checkpoint as ckpt
+
+    best = out / "ppo_sweep" / "best"
+    if (best / ckpt.FILENAME).exists():
+        return best, True
+    return out / "ppo_sweep" / "runs" / f"c{min(b.ppo.configs):02d}-s0", False
+
+
 def _stage_sac_ddpg(scenario: Scenario, out: Path, b: Budgets, log) -> dict:
     """SAC and DDPG at the comparison budget beside PPO, with the paper's Fig. 9. PPO is the sweep's
     best agent; when no member escaped (e.g. the smoke preset), its first member stands in, as in the
     ES and robustness stages (a PPO trained here at the comparison budget would be a fourth network
     to compile and train for a row that the sweep already has)."""
     from evade.experiments.compare import compare
-    from evade.learners import checkpoint as ckpt
 
-    ppo = out / "ppo_sweep" / "best"
-    note = None
-    if not (ppo / ckpt.FILENAME).exists():
-        ppo = out / "ppo_sweep" / "runs" / f"c{min(b.ppo.configs):02d}-s0"
-        note = f"no PPO agent escaped; {ppo.name} stands in for PPO"
+    ppo, escaped = _sweep_agent(out, b)
+    note = None if escaped else f"no PPO agent escaped; {ppo.name} stands in for PPO"
+    if note:
         log(f"      {note}")
     algos = ["ppo"] + [a for a in b.comparison.algos if a != "ppo"]
     result = compare(out / "comparison", scenario, algos, steps=b.comparison.steps, seed=0, runs={"ppo": ppo},
@@ -384,13 +393,11 @@ def _stage_es(scenario: Scenario, out: Path, b: Budgets, log, backend=None) -> d
     from evade.experiments.refine import RefineRequest, refine, refine_sweep_paper
     from evade.learners import checkpoint as ckpt
 
-    best = out / "ppo_sweep" / "best"
-    note = None
-    if not (best / ckpt.FILENAME).exists():
-        # No member escaped (e.g. the smoke preset): refine the first member; the search keeps the
-        # best escaping candidate it finds, if any.
-        best = out / "ppo_sweep" / "runs" / f"c{min(b.ppo.configs):02d}-s0"
-        note = f"no PPO agent escaped; refining {best.name}, which does not escape"
+    # No member escaped (e.g. the smoke preset): refine the first member; the search keeps the best
+    # escaping candidate it finds, if any.
+    best, escaped = _sweep_agent(out, b)
+    note = None if escaped else f"no PPO agent escaped; refining {best.name}, which does not escape"
+    if note:
         log(f"      {note}")
     e = b.es
     if e.setups:
@@ -476,7 +483,7 @@ def _stage_robustness(scenario: Scenario, out: Path, b: Budgets, log, backend=No
     train_ppo(run, scenario, config, config.lr0, config.k, 0, resume=resume, env=EscapeEnv(domain=domain))
     agents = {name: path for name, path in _learned_agents(out).items() if name in ("PPO (sweep best)", "ES-enhanced PPO")}
     if not agents:  # no PPO agent escaped (e.g. the smoke preset): the first member stands in
-        agents["PPO (first member)"] = out / "ppo_sweep" / "runs" / f"c{min(b.ppo.configs):02d}-s0"
+        agents["PPO (first member)"] = _sweep_agent(out, b)[0]
     agents["PPO randomised"] = run
     result = compare_robustness(rdir, agents, samples=r.samples, domain=domain, log=log, backend=backend)
     shape = r.grid

@@ -90,11 +90,6 @@ def sample_keys(seed: int, n: int) -> jnp.ndarray:
 
 
 @partial(jax.jit, static_argnums=0)
-def _resets(env: EscapeEnv, keys, params: EnvParams):
-    return jax.vmap(env.reset, in_axes=(0, None))(keys, params)
-
-
-@partial(jax.jit, static_argnums=0)
 def _grid_starts(env: EscapeEnv, keys, geometry, params: EnvParams):
     ep = params.engagement
 
@@ -117,7 +112,7 @@ def sample(env: EscapeEnv, params: EnvParams, n: int, seed: int, lo: int = 0, hi
     if n < 1:
         raise RobustnessError(f"--samples {n}: need at least one engagement")
     keys = sample_keys(seed, n)[lo:hi]
-    obs, states = _resets(env, keys, params)
+    obs, states = env.reset_batch(keys, params)
     geometry = jax.vmap(randomize.geometry_draw, in_axes=(0, None))(keys, params.randomization)
     return Engagements(keys, obs, states, geometry)
 
