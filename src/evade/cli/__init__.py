@@ -436,6 +436,33 @@ def cmd_refine_robust(args) -> int:
     return 0
 
 
+def cmd_distill(args) -> int:
+    """`evade distill`: behaviour cloning of an escapability study's per-engagement optima into a PPO
+    agent's actor (docs/robustness.md)."""
+    from evade.experiments.distill import DistillConfig, DistillError, distill
+
+    config = _build(DistillConfig, args)
+    _log(f"evade distill: {', '.join(args.reference) or 'no study'} into {args.agent}'s actor, {config.epochs} "
+         f"epochs -> {args.out}")
+    try:
+        result = distill(Path(args.out), args.agent, args.reference, config, log=_log)
+    except DistillError as err:
+        raise UsageError(str(err)) from err
+    for p in result["paths"]:
+        _log(f"wrote {p}")
+    report = {k: result[k] for k in DISTILL_KEYS}
+    if args.json:
+        _print_json({**report, "out": args.out})
+    else:
+        for k, v in report.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+DISTILL_KEYS = ("escapable", "expert_escapes_kept", "steps", "expert_velocity_mean_mps", "final_loss",
+                "training_escapes", "training_velocity_mean_mps")
+
+
 def cmd_refine_sweep(args) -> int:
     from evade.experiments.refine import RefineError, refine_sweep_paper, refine_sweep_strategies
     from evade.learners.checkpoint import CheckpointError
@@ -561,6 +588,7 @@ GROUPS = {"train": "train a learner", "sweep": "train a grid of configurations"}
 
 def commands() -> tuple[Command, ...]:
     from evade.engagement.optimize import OptimizeConfig
+    from evade.experiments.distill import DistillConfig
     from evade.experiments.escapability import EscapabilityConfig
     from evade.experiments.refine import RefineRequest
     from evade.experiments.robust_es import RobustESConfig
@@ -585,6 +613,8 @@ def commands() -> tuple[Command, ...]:
         Command(("refine-robust",), "the paper's ES made robust: an escape-first fitness over a batch of "
                                     "engagements of the robustness domain (docs/robustness.md)", cmd_refine_robust,
                 (opt.RefineRobust, RobustESConfig)),
+        Command(("distill",), "behaviour cloning of an escapability study's per-engagement optima into a PPO "
+                              "agent's actor (docs/robustness.md)", cmd_distill, (opt.Distill, DistillConfig)),
         Command(("refine-sweep",), "Table 6's 12 refinement setups, or the strategies at one budget",
                 cmd_refine_sweep, (opt.RefineSweep, RefineRequest, opt.Refine), frozenset({"strategy"})),
         Command(("compare",), "PPO, SAC and DDPG at equal budgets and seeds: Fig. 9 and a table", cmd_compare,

@@ -223,6 +223,15 @@ class Robustness(Json):
 
 
 @dataclass(kw_only=True)
+class Distill(AgentPath, Out, Json):
+    """`evade distill`'s own flags (the fit's are DistillConfig's)."""
+
+    reference: list[str] = field(default_factory=list, metadata={"metavar": "DIR"})
+    """An `evade escapability` study (its --out) whose escapes are the expert's; repeatable (studies of
+    one domain, e.g. two seeds)."""
+
+
+@dataclass(kw_only=True)
 class Escapability(Scenario, Json):
     samples: int = field(default=rb.DEFAULT_SAMPLES, metadata={"metavar": "N"})
     """Engagements: the ones `evade robustness --samples N --seed S` flies."""

@@ -13,6 +13,9 @@ to one action for a single engagement (`batched=False`). Built in:
   the evaluations during training: the same bits as before the flights were one);
 - any other callable, e.g. the ES's candidates with their forward passes unrolled (evade.learners.es).
 
+`replay` flies given per-step actions instead (an open-loop expert's, for distillation) and keeps the
+observations a policy would have seen on the way.
+
 `fly` runs a `lax.while_loop` until every engagement has ended (or `max_steps`), so it costs the
 longest flight's steps; `record` runs a `lax.scan` of `n_steps` and keeps every state (a trajectory).
 Both step the environment with `fold_in(key_i, t)`, the key only the observation noise of a
@@ -109,6 +112,25 @@ def record(env, env_params, policy: Policy, obs, state, keys, n_steps: int, batc
     carry = (obs, state, _no_outcome(env, env_params, state, batched))
     (_, _, outcome), states = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
     return outcome, states
+
+
+def replay(env, env_params, actions, obs, state, keys):
+    """A batch flown under given per-step actions (B, n, 2) instead of a policy (an open-loop
+    schedule's rates), keeping what the agent would have seen: (observations before each step
+    (n, B, 8), whether the engagement was still flying then (n, B), the outcome). Steps after an
+    engagement's end hold it, as `fly` does; an engagement still flying after n steps is truncated
+    there (its outcome says so only if the environment's own horizon ended it). Not jitted."""
+
+    def body(carry, t):
+        obs, state, last = carry
+        act = jax.lax.dynamic_index_in_dim(actions, t, axis=1, keepdims=False)
+        nxt = _advance(env, env_params, lambda _: act, keys, True)(obs, state, last, t)
+        return nxt, (obs, ~state.done)
+
+    carry = (obs, state, _no_outcome(env, env_params, state, True))
+    n = actions.shape[1]
+    (_, _, outcome), (seen, live) = jax.lax.scan(body, carry, jnp.arange(n, dtype=jnp.int32))
+    return seen, live, outcome
 
 
 def starts(env, env_params, batch: int):

@@ -1,0 +1,311 @@
+"""Distillation of the per-engagement optima into a closed-loop policy (issue 15, part 3;
+docs/robustness.md): behaviour cloning of an `evade escapability` study's open-loop escapes.
+
+Each escapable engagement of the study comes with the schedule of its best escape, one command per
+step. Its rates, a_i = (c_i - c_{i-1}) / rate limit with c_{-1} the engagement's initial command,
+are the environment's actions (a fraction of the rate limit per step), so flying them through the
+randomised environment (`flight.replay`, the engagements and observation noise `evade robustness
+--samples N --seed S` flies) re-flies the escape and yields what the agent would have seen on the way:
+pairs (observation, expert action) over every step of every escape. The replay must escape where the
+study did; an engagement whose replay does not (the study's 2 mm margin, flown by the environment's
+step instead of the plain simulator) is left out and counted.
+
+The start agent's actor (a PPO run: its network, its observation normaliser, which is kept) is then
+fitted to those pairs by Adam on the mean squared error between its mean action and the expert's, in
+minibatches over shuffled steps, every engagement's steps weighted alike (a long flight is not worth
+more). The critic is untouched: PPO or the robust ES (`evade refine-robust --agent OUT`) can
+fine-tune the result.
+
+The expert is open loop and knows its engagement, the pursuer's N', b and lag among it; the policy
+sees only its observation. What it learns is the average of the optima over what it cannot tell
+apart, so the study's margin (`evade escapability --margin-m`) is also the distilled policy's: a
+few metres of margin give its errors room above the capture radius.
+
+Outputs in --out: `checkpoint.msgpack` (the start's checkpoint with the actor replaced,
+`meta["refined"]` the request and the summary), `run.json`, `distill.csv`/`.md` (the loss per epoch)
+and `distill.json` (the summary: the data, the fit, and the distilled policy flown through the
+training engagements beside the expert). A rerun with the same request returns the saved result;
+another request in the same folder is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from evade.engagement.schedule import Schedule, ScheduleError
+from evade.environment.randomize import Domain
+from evade.experiments import escapability as esc
+from evade.experiments import robustness as rb
+from evade.experiments.refine import save_refined, with_actor
+from evade.experiments.tables import write_table
+from evade.files import write_json
+from evade.learners import checkpoint as ckpt
+from evade.learners import flight
+from evade.learners.networks import init_network
+from evade.learners.registry import Agent, load_agent
+
+METHOD = "distill"
+LOSS_COLUMNS = ("epoch", "loss", "wall_s")
+
+
+class DistillError(ValueError):
+    """A request that cannot run (a bad reference or start), or a folder that holds another one."""
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """The fit's settings."""
+
+    epochs: int = 60
+    """Passes over the expert's steps."""
+    batch_size: int = 4096
+    """Steps per Adam update (drawn without replacement within an epoch)."""
+    learning_rate: float = 1e-3
+    """Adam's step, cosine-decayed to a tenth over the fit."""
+    seed: int = 0
+    """Seed of the minibatches' shuffles (and of a fresh actor)."""
+    fresh: bool = False
+    """Start the fit from a freshly initialised actor (the learner's initialiser) instead of the start
+    agent's weights; the network's shape and the observation normaliser are the start's either way."""
+
+    def __post_init__(self):
+        for name in ("epochs", "batch_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} = {v!r} must be a positive integer")
+        lr = self.learning_rate
+        if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"learning_rate = {lr!r} must be a positive number")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 31:
+            raise ValueError(f"seed = {self.seed!r} must be a whole number in [0, 2^31)")
+
+
+def expert_actions(commands_rad: np.ndarray, initial_cmd_rad: np.ndarray, rate_limit_rad: float,
+                   n_steps: int) -> np.ndarray:
+    """The environment's actions (n_steps, 2) that fly a per-step command history (m, 2), the command
+    in force over step i, from the initial command: each step's change over the rate limit, clipped
+    to [-1, 1] (the degree files' rounding), and 0 (hold) after the history's end."""
+    c = np.asarray(commands_rad, np.float64)
+    if c.ndim != 2 or c.shape[1] != 2:
+        raise DistillError(f"a command history must be (steps, 2), got {c.shape}")
+    m = min(len(c), n_steps)
+    prev = np.concatenate([np.asarray(initial_cmd_rad, np.float64)[None], c[:m - 1]])
+    out = np.zeros((n_steps, 2))
+    out[:m] = np.clip((c[:m] - prev) / rate_limit_rad, -1.0, 1.0)
+    return out
+
+
+def _commands(path: Path, scenario) -> np.ndarray:
+    efv = scenario.config.efv
+    try:
+        s = Schedule.from_json(path, efv.alpha_limit_deg, efv.heel_limit_deg)
+    except (ScheduleError, OSError) as err:
+        raise DistillError(f"the reference's schedule {path}: {err}") from err
+    steps = np.round(np.asarray(s.t_s) / scenario.config.simulation.dt_s).astype(int)
+    if not np.array_equal(steps, np.arange(len(steps))):
+        raise DistillError(f"the reference's schedule {path} is not one command per step from t = 0")
+    return np.radians(np.stack([s.alpha_deg, s.heel_deg], axis=1))
+
+
+def read_study(ref_dir: str | Path) -> tuple[dict, dict]:
+    """(the study's request, its per-engagement columns) from an `evade escapability --out` folder."""
+    ref_dir = Path(ref_dir)
+    try:
+        request = json.loads((ref_dir / "request.json").read_text())
+    except (OSError, ValueError) as err:
+        raise DistillError(f"--reference {ref_dir}: no readable request.json ({err}); give an `evade "
+                           f"escapability --out` folder") from None
+    try:
+        columns = esc.read_reference(ref_dir)
+    except esc.EscapabilityError as err:
+        raise DistillError(str(err)) from None
+    if len(columns["index"]) != request.get("samples"):
+        raise DistillError(f"--reference {ref_dir}: {len(columns['index'])} engagements in escapability.csv, "
+                           f"its request asks for {request.get('samples')} (an unfinished study: rerun it)")
+    return request, columns
+
+
+@partial(jax.jit, static_argnums=(0,))
+def _replay(env, env_params, batch: rb.Engagements, actions):
+    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(batch.keys, 3)  # as flight.fly_engagements
+    return flight.replay(env, env_params, actions, batch.obs, batch.states, keys)
+
+
+def expert_data(start: Agent, ref_dir: str | Path, log: Callable[[str], None]) -> dict:
+    """The expert's (observation, action) pairs on the study's escapable engagements: {"obs" (N, 8),
+    "actions" (N, 2), "weights" (N,), the counts, the replays' outcomes}."""
+    request, columns = read_study(ref_dir)
+    scenario = start.scenario
+    if request.get("scenario") != json.loads(json.dumps(scenario.config.to_dict())):
+        raise DistillError(f"--reference {ref_dir}: its study is of another scenario than the agent's")
+    try:
+        domain = Domain.from_dict(request["domain"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise DistillError(f"--reference {ref_dir}: its request's domain is not readable ({err})") from None
+    samples, seed = int(request["samples"]), int(request["seed"])
+    env, env_params = rb.environment(domain, scenario)
+    chosen = np.flatnonzero(columns["escapable"])
+    if chosen.size == 0:
+        raise DistillError(f"--reference {ref_dir}: no escapable engagement to learn from")
+    n_steps = int(max(columns["optimal_steps"][chosen])) + 1
+    parts = [rb.sample(env, env_params, samples, seed, a, b) for a, b in rb.blocks(samples)]
+    batch = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
+    batch = jax.tree_util.tree_map(lambda x: x[chosen], batch)
+    initial = np.asarray(batch.states.engagement.efv_cmd)
+    rate = float(env_params.engagement.efv_rate_limit_rad)
+    actions = np.stack([expert_actions(_commands(Path(ref_dir) / columns["schedule"][i], scenario), initial[j],
+                                       rate, n_steps) for j, i in enumerate(chosen)])
+    seen, live, o = jax.device_get(_replay(env, env_params, batch, jnp.asarray(actions)))
+    escaped = np.asarray(o.escaped, bool)
+    v_ref = columns["optimal_residual_velocity_mps"][chosen]
+    dv = np.abs(np.asarray(o.residual_velocity_mps) - v_ref)[escaped]
+    log(f"distill: {chosen.size} escapable engagements of {samples} (seed {seed}); the environment re-flies "
+        f"{int(escaped.sum())} of their escapes (largest speed difference {dv.max() if dv.size else 0:.2e} m/s)")
+    live = np.asarray(live, bool).T & escaped[:, None]  # (B, n): the steps of the kept escapes
+    steps = live.sum(axis=1)
+    weights = np.where(live, 1.0 / np.maximum(steps, 1)[:, None], 0.0)
+    sel = live.ravel()
+    obs = np.asarray(seen).transpose(1, 0, 2).reshape(-1, seen.shape[-1])[sel]
+    return {"obs": obs, "actions": actions.reshape(-1, 2)[sel], "weights": weights.ravel()[sel],
+            "samples": samples, "seed": seed,
+            "escapable": int(chosen.size), "kept": int(escaped.sum()), "steps": int(sel.sum()),
+            "expert_velocity_mps": float(np.asarray(o.residual_velocity_mps)[escaped].mean()),
+            "expert_distance_m": float(np.asarray(o.evasion_distance_m)[escaped].mean()),
+            "largest_speed_difference_mps": float(dv.max()) if dv.size else 0.0,
+            "env": env, "env_params": env_params, "batch": jax.tree_util.tree_map(lambda x: x[escaped], batch)}
+
+
+def fit(learner, params: dict, norm, data: dict, config: DistillConfig, log: Callable[[str], None]):
+    """The actor fitted to the expert's pairs (module docstring): (the actor, the loss per epoch)."""
+    obs = jnp.asarray(data["obs"])
+    target = jnp.asarray(data["actions"], jnp.float32)
+    weight = jnp.asarray(data["weights"], jnp.float32)
+    n = int(obs.shape[0])
+    size = min(config.batch_size, n)
+    per_epoch = n // size
+    total = per_epoch * config.epochs
+    sched = optax.cosine_decay_schedule(config.learning_rate, total, alpha=0.1)
+    tx = optax.adam(sched)
+
+    def loss_fn(actor, idx):
+        mean, _, _ = learner.policy({**params, "actor": actor}, norm, obs[idx])
+        err = jnp.sum((mean - target[idx]) ** 2, axis=-1)
+        return jnp.sum(weight[idx] * err) / jnp.sum(weight[idx])
+
+    @jax.jit
+    def epoch(actor, opt_state, key):
+        order = jax.random.permutation(key, n)[:per_epoch * size].reshape(per_epoch, size)
+
+        def one(carry, idx):
+            actor, opt_state = carry
+            loss, grad = jax.value_and_grad(loss_fn)(actor, idx)
+            updates, opt_state = tx.update(grad, opt_state, actor)
+            return (optax.apply_updates(actor, updates), opt_state), loss
+
+        (actor, opt_state), losses = jax.lax.scan(one, (actor, opt_state), order)
+        return actor, opt_state, jnp.mean(losses)
+
+    key = jax.random.PRNGKey(config.seed)
+    if config.fresh:
+        actor = init_network(learner.actor, jax.random.fold_in(key, 0), jnp.zeros((obs.shape[1],), jnp.float32))
+    else:
+        actor = params["actor"]
+    opt_state = tx.init(actor)
+    record, t0 = [], time.time()
+    for e in range(1, config.epochs + 1):
+        actor, opt_state, loss = epoch(actor, opt_state, jax.random.fold_in(key, e))
+        record.append({"epoch": e, "loss": float(loss), "wall_s": round(time.time() - t0, 2)})
+        if e == 1 or e % 10 == 0 or e == config.epochs:
+            wall = time.time() - t0
+            log(f"distill epoch {e}/{config.epochs}: loss {float(loss):.5f}, {e * per_epoch * size / wall:.0f} "
+                f"steps/s, ETA {wall / e * (config.epochs - e):.0f} s")
+    return actor, record
+
+
+def _request(agent_path: Path, refs: list[Path], config: DistillConfig) -> dict:
+    return {"method": METHOD, "start": str(agent_path), "reference": [str(r) for r in refs],
+            **dataclasses.asdict(config)}
+
+
+def _joined(parts: list[dict]) -> dict:
+    """Several studies' data as one (the same scenario and domain: one environment flies them all)."""
+    first = parts[0]
+    for p in parts[1:]:
+        if p["env"] != first["env"]:
+            raise DistillError("the --reference studies are of different domains: distil one domain at a time")
+    cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
+    kept = sum(p["kept"] for p in parts)
+    return {"obs": cat("obs"), "actions": cat("actions"), "weights": cat("weights"), "kept": kept,
+            "escapable": sum(p["escapable"] for p in parts), "steps": sum(p["steps"] for p in parts),
+            "expert_velocity_mps": sum(p["expert_velocity_mps"] * p["kept"] for p in parts) / kept,
+            "expert_distance_m": sum(p["expert_distance_m"] * p["kept"] for p in parts) / kept,
+            "largest_speed_difference_mps": max(p["largest_speed_difference_mps"] for p in parts),
+            "env": first["env"], "env_params": first["env_params"],
+            "batch": jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *(p["batch"] for p in parts)),
+            "studies": [{"samples": p["samples"], "seed": p["seed"], "escapable": p["escapable"], "kept": p["kept"]}
+                        for p in parts]}
+
+
+def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: DistillConfig = DistillConfig(),
+            log: Callable[[str], None] | None = None) -> dict:
+    """The start agent's actor distilled from the reference studies' escapes into out (module
+    docstring). Returns the summary and the written paths."""
+    log = log or (lambda s: None)
+    out, refs = Path(out), [Path(r) for r in refs]
+    if not refs:
+        raise DistillError("no --reference study: give an `evade escapability --out` folder")
+    request = _request(Path(agent_path), refs, config)
+    summary_path = out / "distill.json"
+    if summary_path.exists():
+        saved = json.loads(summary_path.read_text())
+        if saved.get("request") != request:
+            raise DistillError(f"{out} holds another distillation ({saved.get('request')}); give a new --out "
+                               f"or the same request")
+        log(f"distill: {out} holds this distillation, done earlier")
+        return {**saved, "paths": []}
+    if out.exists() and any(out.iterdir()):
+        raise DistillError(f"{out} is not empty and holds no distillation: give a new --out")
+    try:
+        start = load_agent(agent_path)
+    except ckpt.CheckpointError as err:
+        raise DistillError(str(err)) from err
+    if start.algo != "ppo":
+        raise DistillError(f"{agent_path}: a {start.algo} agent; distillation fits PPO actors")
+    t0 = time.time()
+    data = _joined([expert_data(start, r, log) for r in refs])
+    if data["kept"] == 0:
+        raise DistillError(f"--reference {', '.join(map(str, refs))}: the environment re-flies none of the escapes")
+    actor, record = fit(start.learner, start.params, start.obs_norm, data, config, log)
+    o = rb.fly(with_actor(start, actor), data["env"], data["env_params"], data["batch"])
+    escaped = np.asarray(o["escaped"], bool)
+    v = np.asarray(o["residual_velocity_mps"])
+    summary = {"method": METHOD, "request": request, "studies": data["studies"], "escapable": data["escapable"],
+               "expert_escapes_kept": data["kept"], "steps": data["steps"],
+               "largest_speed_difference_mps": data["largest_speed_difference_mps"],
+               "expert_velocity_mean_mps": data["expert_velocity_mps"],
+               "expert_distance_mean_m": data["expert_distance_m"], "final_loss": record[-1]["loss"],
+               "training_escapes": int(escaped.sum()),
+               "training_velocity_mean_mps": float(v[escaped].mean()) if escaped.any() else math.nan,
+               "wall_s": round(time.time() - t0, 1)}
+    log(f"distill: the policy escapes {summary['training_escapes']} of the {data['kept']} expert escapes it was "
+        f"fitted on, at {summary['training_velocity_mean_mps']:.2f} m/s mean (the expert "
+        f"{data['expert_velocity_mps']:.2f})")
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [save_refined(out, start, actor, {**summary, "record": record})]
+    paths += list(write_table(out / "distill", LOSS_COLUMNS, [tuple(r[c] for c in LOSS_COLUMNS) for r in record],
+                              f"Distillation of {', '.join(map(str, refs))} into {agent_path}'s actor: the "
+                              f"weighted mean squared action error per epoch"))
+    paths.append(write_json(summary_path, summary))
+    return {**summary, "paths": paths}
