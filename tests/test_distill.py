@@ -10,6 +10,7 @@ format `evade escapability --out` writes (request.json, escapability.csv, schedu
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,22 @@ def test_expert_actions_by_hand():
         ds.expert_actions(cmds[:, 0], c0, r, 5)
 
 
+def test_a_study_with_a_larger_capture_radius_is_a_margin(study, scenario, tmp_path):
+    """A study of the agent's scenario with a larger capture radius is read as its own: the same
+    engagements, re-flown to the same outcomes, its radius recorded."""
+    out, _ = study
+    ref = tmp_path / "r35"
+    shutil.copytree(out, ref)
+    request = json.loads((ref / "request.json").read_text())
+    request["scenario"]["simulation"]["capture_radius_m"] = 35.0
+    write_json(ref / "request.json", request)
+    start = load_agent(START)
+    a, b = ds.expert_data(start, out, lambda s: None), ds.expert_data(start, ref, lambda s: None)
+    assert (a["capture_radius_m"], b["capture_radius_m"]) == (30.0, 35.0)
+    np.testing.assert_array_equal(a["obs"], b["obs"])
+    np.testing.assert_array_equal(a["actions"], b["actions"])
+
+
 def test_the_environment_re_flies_each_escape(study, scenario):
     """Flown as actions by the randomised environment, every escape of the study lands on the plain
     simulator's outcome; the pairs start from the robustness sample's first observations with the
@@ -141,8 +158,18 @@ def test_distilling_the_pull_up_gives_it_back(study, scenario, tmp_path, capsys)
     for extra, msg in ((["--epochs", "3"], "holds another distillation"),):
         assert main(argv[:-1] + extra) == 2
         assert msg in capsys.readouterr().err
+    request = json.loads((out / "request.json").read_text())
+    for name, sim_change, cfg_change in (("smaller", {"capture_radius_m": 25.0}, {}),
+                                         ("other", {}, {"efv": {**request["scenario"]["efv"], "mass_kg": 900.0}})):
+        ref = tmp_path / name
+        shutil.copytree(out, ref)
+        scen = {**request["scenario"], **cfg_change,
+                "simulation": {**request["scenario"]["simulation"], **sim_change}}
+        write_json(ref / "request.json", {**request, "scenario": scen})
     refused = [(["--reference", str(tmp_path)], "no readable request.json"),
-               ([], "no --reference study")]
+               ([], "no --reference study"),
+               (["--reference", str(tmp_path / "smaller")], "its capture radius 25 m is below the agent's 30 m"),
+               (["--reference", str(tmp_path / "other")], "only a larger capture radius may differ")]
     for ref, msg in refused:
         assert main(["distill", "--agent", str(START), *ref, "--out", str(tmp_path / "x")]) == 2
         assert msg in capsys.readouterr().err

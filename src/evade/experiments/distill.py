@@ -18,8 +18,11 @@ fine-tune the result.
 
 The expert is open loop and knows its engagement, the pursuer's N', b and lag among it; the policy
 sees only its observation. What it learns is the average of the optima over what it cannot tell
-apart, so the study's margin (`evade escapability --margin-m`) is also the distilled policy's: a
-few metres of margin give its errors room above the capture radius.
+apart, and the optima ride the capture radius (most within 1.5 m of it), so its errors fall on
+either side. A study of a scenario that differs from the agent's only in a larger capture radius
+(`evade escapability --scenario` with, e.g., `capture_radius_m = 35`) is accepted: its escapes keep
+that much more distance, a margin for the policy's errors. (`--margin-m` is not such a margin: the
+study still keeps the fastest iterate above R_c.)
 
 Outputs in --out: `checkpoint.msgpack` (the start's checkpoint with the actor replaced,
 `meta["refined"]` the request and the summary), `run.json`, `distill.csv`/`.md` (the loss per epoch)
@@ -137,6 +140,24 @@ def read_study(ref_dir: str | Path) -> tuple[dict, dict]:
     return request, columns
 
 
+def _expert_radius(theirs, scenario, ref_dir: Path) -> float:
+    """The study's capture radius, which may exceed the agent's (its escapes then keep that much
+    more distance: a margin); every other setting of the two scenarios must agree."""
+    mine = json.loads(json.dumps(scenario.config.to_dict()))
+    try:
+        radius = float(theirs["simulation"]["capture_radius_m"])
+        rest = {**theirs, "simulation": {**theirs["simulation"], "capture_radius_m": mine["simulation"]["capture_radius_m"]}}
+    except (KeyError, TypeError, ValueError):
+        raise DistillError(f"--reference {ref_dir}: its request's scenario is not readable") from None
+    if rest != mine:
+        raise DistillError(f"--reference {ref_dir}: its study is of another scenario than the agent's (only a larger "
+                           f"capture radius may differ)")
+    if radius < mine["simulation"]["capture_radius_m"]:
+        raise DistillError(f"--reference {ref_dir}: its capture radius {radius:g} m is below the agent's "
+                           f"{mine['simulation']['capture_radius_m']:g} m, so its escapes need not escape the agent's")
+    return radius
+
+
 @partial(jax.jit, static_argnums=(0,))
 def _replay(env, env_params, batch: rb.Engagements, actions):
     keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(batch.keys, 3)  # as flight.fly_engagements
@@ -148,8 +169,7 @@ def expert_data(start: Agent, ref_dir: str | Path, log: Callable[[str], None]) -
     "actions" (N, 2), "weights" (N,), the counts, the replays' outcomes}."""
     request, columns = read_study(ref_dir)
     scenario = start.scenario
-    if request.get("scenario") != json.loads(json.dumps(scenario.config.to_dict())):
-        raise DistillError(f"--reference {ref_dir}: its study is of another scenario than the agent's")
+    radius = _expert_radius(request.get("scenario"), scenario, ref_dir)
     try:
         domain = Domain.from_dict(request["domain"])
     except (KeyError, TypeError, ValueError) as err:
@@ -171,7 +191,7 @@ def expert_data(start: Agent, ref_dir: str | Path, log: Callable[[str], None]) -
     escaped = np.asarray(o.escaped, bool)
     v_ref = columns["optimal_residual_velocity_mps"][chosen]
     dv = np.abs(np.asarray(o.residual_velocity_mps) - v_ref)[escaped]
-    log(f"distill: {chosen.size} escapable engagements of {samples} (seed {seed}); the environment re-flies "
+    log(f"distill: {chosen.size} escapable engagements of {samples} (seed {seed}, R_c {radius:g} m); the environment re-flies "
         f"{int(escaped.sum())} of their escapes (largest speed difference {dv.max() if dv.size else 0:.2e} m/s)")
     live = np.asarray(live, bool).T & escaped[:, None]  # (B, n): the steps of the kept escapes
     steps = live.sum(axis=1)
@@ -179,7 +199,7 @@ def expert_data(start: Agent, ref_dir: str | Path, log: Callable[[str], None]) -
     sel = live.ravel()
     obs = np.asarray(seen).transpose(1, 0, 2).reshape(-1, seen.shape[-1])[sel]
     return {"obs": obs, "actions": actions.reshape(-1, 2)[sel], "weights": weights.ravel()[sel],
-            "samples": samples, "seed": seed,
+            "samples": samples, "seed": seed, "capture_radius_m": radius,
             "escapable": int(chosen.size), "kept": int(escaped.sum()), "steps": int(sel.sum()),
             "expert_velocity_mps": float(np.asarray(o.residual_velocity_mps)[escaped].mean()),
             "expert_distance_m": float(np.asarray(o.evasion_distance_m)[escaped].mean()),
@@ -254,7 +274,7 @@ def _joined(parts: list[dict]) -> dict:
             "largest_speed_difference_mps": max(p["largest_speed_difference_mps"] for p in parts),
             "env": first["env"], "env_params": first["env_params"],
             "batch": jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *(p["batch"] for p in parts)),
-            "studies": [{"samples": p["samples"], "seed": p["seed"], "escapable": p["escapable"], "kept": p["kept"]}
+            "studies": [{k: p[k] for k in ("samples", "seed", "capture_radius_m", "escapable", "kept")}
                         for p in parts]}
 
 
