@@ -144,7 +144,7 @@ def test_distilling_the_pull_up_gives_it_back(study, scenario, tmp_path, capsys)
     assert report["training_escapes"] == report["expert_escapes_kept"] == int(escaped.sum())
     want = np.mean(np.asarray(rows["residual_velocity_mps"])[escaped])
     assert report["training_velocity_mean_mps"] == pytest.approx(want, abs=0.5)
-    losses = [float(line.split(",")[1]) for line in (dest / "distill.csv").read_text().splitlines()[1:]]
+    losses = [float(line.split(",")[2]) for line in (dest / "distill.csv").read_text().splitlines()[1:]]
     assert len(losses) == FIT.epochs and losses[-1] < 0.02 * losses[0]
     agent = load_agent(dest)
     env, params = rb.environment(Domain(), scenario)
@@ -174,3 +174,21 @@ def test_distilling_the_pull_up_gives_it_back(study, scenario, tmp_path, capsys)
         assert main(["distill", "--agent", str(START), *ref, "--out", str(tmp_path / "x")]) == 2
         assert msg in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_relabelling_from_the_policys_states(study, scenario):
+    """DAgger's relabelling (a tiny optimiser): from each state of the policy's flights still flying
+    at t, an escape is found at least wherever the policy's own continuation escapes (it is a warm
+    start, never lost); every continuation found, flown through the environment after the policy's
+    own first t steps, escapes; each continuation's pairs weigh 1 in all, and every label is an
+    action in [-1, 1]."""
+    out, _ = study
+    start = load_agent(START)
+    tiny = esc.EscapabilityConfig(starts=2, iterations=(2, 1), block_engagements=2)
+    data = ds.relabel(start, start.params["actor"], out, (2.0,), tiny, lambda s: None)
+    (t,) = data["times"]
+    assert t["flying"] >= t["found"] >= t["own_escapes"]
+    assert data["kept"] == data["escapable"] == t["found"] > 0
+    assert data["weights"].sum() == pytest.approx(data["kept"])
+    assert data["steps"] == len(data["obs"]) == len(data["actions"])
+    assert np.all(np.abs(data["actions"]) <= 1.0)

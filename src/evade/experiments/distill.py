@@ -60,7 +60,7 @@ from evade.learners.networks import init_network
 from evade.learners.registry import Agent, load_agent
 
 METHOD = "distill"
-LOSS_COLUMNS = ("epoch", "loss", "wall_s")
+LOSS_COLUMNS = ("epoch", "round", "loss", "wall_s")
 
 
 class DistillError(ValueError):
@@ -82,6 +82,12 @@ class DistillConfig:
     fresh: bool = False
     """Start the fit from a freshly initialised actor (the learner's initialiser) instead of the start
     agent's weights; the network's shape and the observation normaliser are the start's either way."""
+    dagger_rounds: int = 0
+    """Rounds of DAgger-style relabelling after the fit (`relabel`): the policy flies the study's
+    engagements, the optimiser finds the best escape from its state at each of dagger_times_s, those
+    pairs join the data and the fit continues (epochs again); 0: behaviour cloning alone."""
+    dagger_times_s: tuple[float, ...] = (2.0, 5.0)
+    """The times of the policy's flights from which the relabelling optimises."""
 
     def __post_init__(self):
         for name in ("epochs", "batch_size"):
@@ -93,6 +99,19 @@ class DistillConfig:
             raise ValueError(f"learning_rate = {lr!r} must be a positive number")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 31:
             raise ValueError(f"seed = {self.seed!r} must be a whole number in [0, 2^31)")
+        r = self.dagger_rounds
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ValueError(f"dagger_rounds = {r!r} must be a whole number >= 0")
+        times = self.dagger_times_s
+        if not times or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) and t > 0
+                                for t in times):
+            raise ValueError(f"dagger_times_s = {times!r} must be one or more positive times (s)")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        if not self.dagger_rounds:  # behaviour cloning alone: the request of the runs before DAgger
+            del d["dagger_rounds"], d["dagger_times_s"]
+        return d
 
 
 def expert_actions(commands_rad: np.ndarray, initial_cmd_rad: np.ndarray, rate_limit_rad: float,
@@ -164,47 +183,153 @@ def _replay(env, env_params, batch: rb.Engagements, actions):
     return flight.replay(env, env_params, actions, batch.obs, batch.states, keys)
 
 
-def expert_data(start: Agent, ref_dir: str | Path, log: Callable[[str], None]) -> dict:
-    """The expert's (observation, action) pairs on the study's escapable engagements: {"obs" (N, 8),
-    "actions" (N, 2), "weights" (N,), the counts, the replays' outcomes}."""
+def _study(start: Agent, ref_dir: str | Path) -> dict:
+    """A reference study's engagements as the agent flies them: the request's numbers, the columns,
+    the environment, and the escapable engagements' batch (`chosen` their indices)."""
     request, columns = read_study(ref_dir)
-    scenario = start.scenario
-    radius = _expert_radius(request.get("scenario"), scenario, ref_dir)
+    radius = _expert_radius(request.get("scenario"), start.scenario, ref_dir)
     try:
         domain = Domain.from_dict(request["domain"])
     except (KeyError, TypeError, ValueError) as err:
         raise DistillError(f"--reference {ref_dir}: its request's domain is not readable ({err})") from None
     samples, seed = int(request["samples"]), int(request["seed"])
-    env, env_params = rb.environment(domain, scenario)
+    env, env_params = rb.environment(domain, start.scenario)
     chosen = np.flatnonzero(columns["escapable"])
     if chosen.size == 0:
         raise DistillError(f"--reference {ref_dir}: no escapable engagement to learn from")
-    n_steps = int(max(columns["optimal_steps"][chosen])) + 1
     parts = [rb.sample(env, env_params, samples, seed, a, b) for a, b in rb.blocks(samples)]
-    batch = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
-    batch = jax.tree_util.tree_map(lambda x: x[chosen], batch)
-    initial = np.asarray(batch.states.engagement.efv_cmd)
-    rate = float(env_params.engagement.efv_rate_limit_rad)
-    actions = np.stack([expert_actions(_commands(Path(ref_dir) / columns["schedule"][i], scenario), initial[j],
-                                       rate, n_steps) for j, i in enumerate(chosen)])
-    seen, live, o = jax.device_get(_replay(env, env_params, batch, jnp.asarray(actions)))
+    batch = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[chosen], *parts)
+    return {"dir": Path(ref_dir), "columns": columns, "capture_radius_m": radius, "domain": domain,
+            "samples": samples, "seed": seed, "env": env, "env_params": env_params, "chosen": chosen, "batch": batch}
+
+
+def _pairs(study: dict, batch: rb.Engagements, actions: np.ndarray, first: np.ndarray | None = None) -> dict:
+    """The (observation, action) pairs of the given per-step actions (B, n, 2) flown through the
+    study's engagements `batch`, from each row's step first[i] on (default 0) and only where the
+    flight escapes; every row's pairs weigh 1 in all."""
+    seen, live, o = jax.device_get(_replay(study["env"], study["env_params"], batch, jnp.asarray(actions)))
     escaped = np.asarray(o.escaped, bool)
-    v_ref = columns["optimal_residual_velocity_mps"][chosen]
-    dv = np.abs(np.asarray(o.residual_velocity_mps) - v_ref)[escaped]
-    log(f"distill: {chosen.size} escapable engagements of {samples} (seed {seed}, R_c {radius:g} m); the environment re-flies "
-        f"{int(escaped.sum())} of their escapes (largest speed difference {dv.max() if dv.size else 0:.2e} m/s)")
-    live = np.asarray(live, bool).T & escaped[:, None]  # (B, n): the steps of the kept escapes
+    live = np.asarray(live, bool).T & escaped[:, None]  # (B, n)
+    if first is not None:
+        live &= np.arange(live.shape[1])[None, :] >= np.asarray(first)[:, None]
     steps = live.sum(axis=1)
     weights = np.where(live, 1.0 / np.maximum(steps, 1)[:, None], 0.0)
     sel = live.ravel()
     obs = np.asarray(seen).transpose(1, 0, 2).reshape(-1, seen.shape[-1])[sel]
     return {"obs": obs, "actions": actions.reshape(-1, 2)[sel], "weights": weights.ravel()[sel],
-            "samples": samples, "seed": seed, "capture_radius_m": radius,
-            "escapable": int(chosen.size), "kept": int(escaped.sum()), "steps": int(sel.sum()),
-            "expert_velocity_mps": float(np.asarray(o.residual_velocity_mps)[escaped].mean()),
-            "expert_distance_m": float(np.asarray(o.evasion_distance_m)[escaped].mean()),
+            "escaped": escaped, "outcome": o, "steps": int(sel.sum())}
+
+
+def _summary_of(study: dict, pairs: dict, escapable: int, dv: np.ndarray) -> dict:
+    o, escaped = pairs["outcome"], pairs["escaped"]
+    return {"obs": pairs["obs"], "actions": pairs["actions"], "weights": pairs["weights"],
+            "samples": study["samples"], "seed": study["seed"], "capture_radius_m": study["capture_radius_m"],
+            "escapable": escapable, "kept": int(escaped.sum()), "steps": pairs["steps"],
+            "expert_velocity_mps": float(np.asarray(o.residual_velocity_mps)[escaped].mean()) if escaped.any() else 0.0,
+            "expert_distance_m": float(np.asarray(o.evasion_distance_m)[escaped].mean()) if escaped.any() else 0.0,
             "largest_speed_difference_mps": float(dv.max()) if dv.size else 0.0,
-            "env": env, "env_params": env_params, "batch": jax.tree_util.tree_map(lambda x: x[escaped], batch)}
+            "env": study["env"], "env_params": study["env_params"], "batch": study["batch"]}
+
+
+def expert_data(start: Agent, ref_dir: str | Path, log: Callable[[str], None]) -> dict:
+    """The expert's (observation, action) pairs on the study's escapable engagements: {"obs" (N, 8),
+    "actions" (N, 2), "weights" (N,), the counts, the replays' outcomes}."""
+    study = _study(start, ref_dir)
+    columns, chosen, batch = study["columns"], study["chosen"], study["batch"]
+    n_steps = int(max(columns["optimal_steps"][chosen])) + 1
+    initial = np.asarray(batch.states.engagement.efv_cmd)
+    rate = float(study["env_params"].engagement.efv_rate_limit_rad)
+    actions = np.stack([expert_actions(_commands(Path(ref_dir) / columns["schedule"][i], start.scenario), initial[j],
+                                       rate, n_steps) for j, i in enumerate(chosen)])
+    pairs = _pairs(study, batch, actions)
+    escaped = pairs["escaped"]
+    dv = np.abs(np.asarray(pairs["outcome"].residual_velocity_mps) - columns["optimal_residual_velocity_mps"][chosen])
+    dv = dv[escaped]
+    log(f"distill: {chosen.size} escapable engagements of {study['samples']} (seed {study['seed']}, R_c "
+        f"{study['capture_radius_m']:g} m); the environment re-flies {int(escaped.sum())} of their escapes (largest "
+        f"speed difference {dv.max() if dv.size else 0:.2e} m/s)")
+    data = _summary_of(study, pairs, int(chosen.size), dv)
+    data["batch"] = jax.tree_util.tree_map(lambda x: x[escaped], batch)
+    return data
+
+
+@partial(jax.jit, static_argnums=(0, 1, 8))
+def _record(learner, env, env_params, params, norm, keys, obs, states, n: int):
+    keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 3)  # as flight.fly_engagements
+    return flight.record(env, env_params, flight.shared_policy(learner, params, norm), obs, states, keys, n)
+
+
+def relabel(start: Agent, actor, ref_dir: str | Path, times_s: tuple[float, ...], config: esc.EscapabilityConfig,
+            log: Callable[[str], None]) -> dict:
+    """DAgger's relabelling: the policy (start with `actor`) flies the study's escapable
+    engagements; from its state at each of `times_s` (where it is still flying) the optimiser finds
+    the best escape from there on (`escapability.optimise_states`: the full pull-up from that state,
+    the policy's own continuation as a warm start, random starts), and the pairs are the
+    observations of the policy's flight up to that time followed by the optimum's, labelled from
+    that time on. `expert_data`'s form: the pairs of every continuation that escapes."""
+    study = _study(start, ref_dir)
+    env, env_params, batch = study["env"], study["env_params"], study["batch"]
+    scenario, n = start.scenario, config.horizon_steps
+    dt = scenario.config.simulation.dt_s
+    params = {**start.params, "actor": actor}
+    outcome, states = jax.device_get(_record(start.learner, env, env_params, params, start.obs_norm, batch.keys,
+                                             batch.obs, batch.states, n))
+    _, base, per_row_all, _ = rb.engagements(scenario, study["domain"], study["samples"], study["seed"], 0,
+                                             study["samples"])
+    per_row_all = jax.tree_util.tree_map(lambda x: np.asarray(x)[study["chosen"]], per_row_all)
+    cmds = np.asarray(states.efv_cmd)  # (n, B, 2): states[k] is after step k, its command in force over k
+    ended = np.asarray(outcome.steps)
+    rate = float(env_params.engagement.efv_rate_limit_rad)
+    c0 = np.asarray(batch.states.engagement.efv_cmd)
+    parts, tried, found, per_time = [], 0, 0, []
+    for t_s in times_s:
+        t = int(round(t_s / dt))
+        rows = np.flatnonzero(ended > t + 1)  # still flying after step t
+        if rows.size == 0 or t < 1:
+            continue
+        initial = jax.tree_util.tree_map(lambda x: np.asarray(x)[t - 1][rows], states)  # at step t
+        own = np.concatenate([cmds[t:, rows], np.repeat(cmds[-1:, rows], t, axis=0)])  # the policy from t, held
+        prev = np.concatenate([cmds[t - 1:t, rows], own[:-1]])
+        warm = np.clip((own - prev) / rate, -1.0, 1.0).transpose(1, 0, 2)[:, None]  # (r, 1, n, 2)
+        answers = []
+        size = config.block_engagements
+        for lo in range(0, rows.size, size):
+            hi = min(lo + size, rows.size)
+            pad = lambda x: np.concatenate([x[lo:hi], np.repeat(x[hi - 1:hi], size - (hi - lo), axis=0)])  # noqa: E731
+            per_row = jax.tree_util.tree_map(lambda x: jnp.asarray(pad(x[rows])), per_row_all)
+            init = jax.tree_util.tree_map(lambda x: jnp.asarray(pad(x)), initial)
+            answers.append(esc.optimise_states(scenario, base, per_row, init, np.arange(lo, lo + size) + 7919 * t,
+                                               config, pad(warm), None, hi - lo))
+        ok = np.concatenate([a["escapable"] for a in answers])
+        schedules = [s for a in answers for s in a["schedules"]]
+        tried, found = tried + rows.size, found + int(ok.sum())
+        per_time.append({"t_s": t_s, "flying": int(rows.size), "found": int(ok.sum()),
+                         "own_escapes": int(np.asarray(outcome.escaped)[rows].sum())})
+        log(f"distill relabel at {t_s:g} s: {rows.size} flights still flying, an escape from there found for {int(ok.sum())} "
+            f"(the policy's own continuation escapes {int(np.asarray(outcome.escaped)[rows].sum())})")
+        keep = rows[ok]
+        if keep.size == 0:
+            continue
+        m = max(t + len(s.t_s) for s in schedules if s is not None) + 1
+        actions = np.zeros((keep.size, m, 2))
+        for j, (row, sch) in enumerate(zip(keep, [s for s in schedules if s is not None])):
+            later = np.radians(np.stack([sch.alpha_deg, sch.heel_deg], axis=1))
+            history = np.concatenate([cmds[:t, row], later])
+            actions[j] = expert_actions(history, c0[row], rate, m)
+        sub = jax.tree_util.tree_map(lambda x: x[keep], batch)
+        pairs = _pairs(study, sub, actions, np.full(keep.size, t))
+        parts.append(pairs)
+    if not parts:
+        raise DistillError("the relabelling found no escape from any of the policy's states")
+    joined = {k: np.concatenate([p[k] for p in parts]) for k in ("obs", "actions", "weights")}
+    kept = sum(int(p["escaped"].sum()) for p in parts)
+    v = np.concatenate([np.asarray(p["outcome"].residual_velocity_mps)[p["escaped"]] for p in parts])
+    log(f"distill relabel: {kept} of {found} continuations re-flown to an escape ({tried} states tried)")
+    return {**joined, "samples": study["samples"], "seed": study["seed"], "capture_radius_m": study["capture_radius_m"],
+            "escapable": found, "kept": kept, "steps": int(len(joined["obs"])),
+            "expert_velocity_mps": float(v.mean()) if v.size else 0.0, "expert_distance_m": 0.0,
+            "largest_speed_difference_mps": 0.0, "env": env, "env_params": env_params, "batch": batch,
+            "times": per_time}
 
 
 def fit(learner, params: dict, norm, data: dict, config: DistillConfig, log: Callable[[str], None]):
@@ -255,8 +380,7 @@ def fit(learner, params: dict, norm, data: dict, config: DistillConfig, log: Cal
 
 
 def _request(agent_path: Path, refs: list[Path], config: DistillConfig) -> dict:
-    return {"method": METHOD, "start": str(agent_path), "reference": [str(r) for r in refs],
-            **dataclasses.asdict(config)}
+    return {"method": METHOD, "start": str(agent_path), "reference": [str(r) for r in refs], **config.to_dict()}
 
 
 def _joined(parts: list[dict]) -> dict:
@@ -296,7 +420,8 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
         log(f"distill: {out} holds this distillation, done earlier")
         return {**saved, "paths": []}
     if out.exists() and any(out.iterdir()):
-        raise DistillError(f"{out} is not empty and holds no distillation: give a new --out")
+        raise DistillError(f"{out} is not empty and holds no finished distillation: give a new --out (a distillation "
+                           f"stopped during its DAgger rounds starts again in a fresh folder)")
     try:
         start = load_agent(agent_path)
     except ckpt.CheckpointError as err:
@@ -308,7 +433,25 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
     if data["kept"] == 0:
         raise DistillError(f"--reference {', '.join(map(str, refs))}: the environment re-flies none of the escapes")
     actor, record = fit(start.learner, start.params, start.obs_norm, data, config, log)
-    o = rb.fly(with_actor(start, actor), data["env"], data["env_params"], data["batch"])
+    for r in record:
+        r["round"] = 0
+    train = data["batch"]
+    rounds = []
+    out.mkdir(parents=True, exist_ok=True)
+    for k in range(1, config.dagger_rounds + 1):
+        before = rb.fly(with_actor(start, actor), data["env"], data["env_params"], train)
+        new = [relabel(start, actor, ref, config.dagger_times_s, esc.CONFIG, log) for ref in refs]
+        data = {**_joined([data] + new), "batch": train}
+        rounds.append({"round": k, "escapes_before": int(np.sum(before["escaped"])), "pairs": int(len(data["obs"])),
+                       "relabelled": sum(p["kept"] for p in new)})
+        actor, more = fit(start.learner, {**start.params, "actor": actor}, start.obs_norm, data,
+                          dataclasses.replace(config, fresh=False), log)
+        record += [{**r, "epoch": r["epoch"] + k * config.epochs, "round": k} for r in more]
+        save_refined(out, start, actor, {"method": METHOD, "request": request, "rounds": rounds, "done": False})
+        log(f"distill DAgger round {k}/{config.dagger_rounds}: {rounds[-1]['relabelled']} continuations relabelled, "
+            f"{rounds[-1]['pairs']} pairs in all; the policy escaped {rounds[-1]['escapes_before']} of {len(train.keys)} "
+            f"training engagements before it")
+    o = rb.fly(with_actor(start, actor), data["env"], data["env_params"], train)
     escaped = np.asarray(o["escaped"], bool)
     v = np.asarray(o["residual_velocity_mps"])
     summary = {"method": METHOD, "request": request, "studies": data["studies"], "escapable": data["escapable"],
@@ -318,11 +461,10 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
                "expert_distance_mean_m": data["expert_distance_m"], "final_loss": record[-1]["loss"],
                "training_escapes": int(escaped.sum()),
                "training_velocity_mean_mps": float(v[escaped].mean()) if escaped.any() else math.nan,
-               "wall_s": round(time.time() - t0, 1)}
+               "dagger_rounds": rounds, "wall_s": round(time.time() - t0, 1)}
     log(f"distill: the policy escapes {summary['training_escapes']} of the {data['kept']} expert escapes it was "
         f"fitted on, at {summary['training_velocity_mean_mps']:.2f} m/s mean (the expert "
         f"{data['expert_velocity_mps']:.2f})")
-    out.mkdir(parents=True, exist_ok=True)
     paths = [save_refined(out, start, actor, {**summary, "record": record})]
     paths += list(write_table(out / "distill", LOSS_COLUMNS, [tuple(r[c] for c in LOSS_COLUMNS) for r in record],
                               f"Distillation of {', '.join(map(str, refs))} into {agent_path}'s actor: the "

@@ -129,12 +129,29 @@ def optimise_block(scenario: Scenario, domain: Domain, samples: int, seed: int, 
     real, e = hi - lo, config.block_engagements
     pad = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], e - real, axis=0)])  # noqa: E731
     per_row, initial = jax.tree_util.tree_map(pad, (per_row, initial))
+    fixed = None if warm is None else np.broadcast_to(warm, (e, *np.shape(warm)))
+    out = optimise_states(scenario, base, per_row, initial, np.arange(lo, lo + e), config, fixed, log, real)
+    return {**{k: np.asarray(x) for k, x in drawn.items()}, **out}
+
+
+def optimise_states(scenario: Scenario, base, per_row: dict, initial, start_ids: np.ndarray,
+                    config: EscapabilityConfig = CONFIG, warm: np.ndarray | None = None,
+                    log: Callable[[str], None] | None = None, real: int | None = None) -> dict:
+    """The best open-loop escape from each of a batch of engagement states (any step of a flight,
+    not only t_0), each in its own engagement (`per_row`): the starts are the full pull-up from the
+    state, then warm[i] (engagement i's own warm starts, (e, w, n, 2) per-step rates) and random ones
+    keyed by start_ids[i]. The first `real` engagements are answered (the rest pad a block). Returns
+    {"escapable", "largest_evasion_distance_m", "optimal_*", "schedules"}: each schedule is the
+    command history from the state on, its outcome the plain simulator's from that state."""
+    e = len(start_ids)
+    real = e if real is None else real
     s, n = config.starts, config.horizon_steps
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(config.seed), i))(jnp.arange(lo, lo + e))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(config.seed), i))(jnp.asarray(start_ids))
     full = np.array(jax.vmap(lambda k: opt.random_starts(k, s, n))(keys))  # (e, s, n, 2)
-    fixed = [full_pull_rates(n)] + ([] if warm is None else list(warm))
-    for j, rates in enumerate(fixed[:s]):
-        full[:, j] = rates
+    full[:, 0] = full_pull_rates(n)
+    if warm is not None:
+        w = min(np.shape(warm)[1], s - 1)
+        full[:, 1:1 + w] = np.asarray(warm)[:, :w]
     full = jnp.asarray(full.reshape(e * s, n, 2))
     p_rows, s0_rows = _rows(per_row, s), _rows(initial, s)
     problem = opt.problem_of(base, config)
@@ -159,22 +176,24 @@ def optimise_block(scenario: Scenario, domain: Domain, samples: int, seed: int, 
     v = best.v.reshape(e, s)[:real]
     top = np.argmax(v, axis=1)
     escapable = np.isfinite(v.max(axis=1))
-    out = {**{k: np.asarray(x) for k, x in drawn.items()}, "escapable": escapable,
-           "largest_evasion_distance_m": d_max.reshape(e, s)[:real].max(axis=1)}
+    out = {"escapable": escapable, "largest_evasion_distance_m": d_max.reshape(e, s)[:real].max(axis=1)}
     # every engagement of the block (the padding too) through the same shapes: one compile per study
     rows = np.pad(np.arange(real) * s + top, (0, e - real), mode="edge")
     steps = np.array([best.flight[r]["steps"] if ok else 0 for r, ok in zip(rows, escapable)])
+    first_step = np.asarray(initial.step)[:real]
     cmds = np.asarray(_command_histories(base, *jax.tree_util.tree_map(lambda x: x[rows], (p_rows, s0_rows)),
                                          jnp.asarray(best.rates[rows]), n=n))
     cfg = scenario.config
-    schedules = [from_commands(cmds[i, :steps[i]], cfg.simulation.dt_s, cfg.efv.alpha_limit_deg,
-                               cfg.efv.heel_limit_deg) if escapable[i] else None for i in range(real)]
+    dt = cfg.simulation.dt_s
+    schedules = [_from_step(from_commands(cmds[i, :steps[i] - first_step[i]], dt, cfg.efv.alpha_limit_deg,
+                                          cfg.efv.heel_limit_deg), int(first_step[i]), dt)
+                 if escapable[i] else None for i in range(real)]
     flown = _replay(scenario, base, per_row, initial, schedules + [None] * (e - real), n)[:real]
     for i in np.flatnonzero(escapable):
         o, f = flown[i], best.flight[rows[i]]
         if not reproduces(o, f):
-            raise EscapabilityError(f"engagement {lo + i}: the plain simulator does not reproduce the optimiser's "
-                                    f"answer: {o} vs {f}")
+            raise EscapabilityError(f"engagement {start_ids[i]}: the plain simulator does not reproduce the "
+                                    f"optimiser's answer: {o} vs {f}")
     nan = np.full(real, np.nan)
     for key, col in (("residual_velocity_mps", "optimal_residual_velocity_mps"),
                      ("evasion_distance_m", "optimal_evasion_distance_m"), ("time_s", "optimal_time_s")):
@@ -182,6 +201,14 @@ def optimise_block(scenario: Scenario, domain: Domain, samples: int, seed: int, 
     out["optimal_steps"] = np.where(escapable, [o["steps"] if o else 0 for o in flown], 0)
     out["schedules"] = schedules
     return out
+
+
+def _from_step(schedule: Schedule, first: int, dt_s: float) -> Schedule:
+    """A schedule of one target per step from step `first` on (the simulator switches by the state's
+    step count); the schedule itself from step 0."""
+    if first == 0:
+        return schedule
+    return dataclasses.replace(schedule, t_s=tuple(round((first + i) * dt_s, 9) for i in range(len(schedule.t_s))))
 
 
 def _replay(scenario: Scenario, base, per_row: dict, initial, schedules: list[Schedule | None],
