@@ -298,8 +298,12 @@ def relabel(start: Agent, actor, ref_dir: str | Path, times_s: tuple[float, ...]
             pad = lambda x: np.concatenate([x[lo:hi], np.repeat(x[hi - 1:hi], size - (hi - lo), axis=0)])  # noqa: E731
             per_row = jax.tree_util.tree_map(lambda x: jnp.asarray(pad(x[rows])), per_row_all)
             init = jax.tree_util.tree_map(lambda x: jnp.asarray(pad(x)), initial)
+            tb = time.time()
             answers.append(esc.optimise_states(scenario, base, per_row, init, np.arange(lo, lo + size) + 7919 * t,
                                                config, pad(warm), None, hi - lo))
+            blocks_left = -(-(rows.size - hi) // size)
+            log(f"distill relabel at {t_s:g} s: states {lo}-{hi - 1} of {rows.size} optimised in {time.time() - tb:.0f} s, "
+                f"{int(answers[-1]['escapable'].sum())} escapes found; ETA {blocks_left * (time.time() - tb):.0f} s for this time")
         ok = np.concatenate([a["escapable"] for a in answers])
         schedules = [s for a in answers for s in a["schedules"]]
         tried, found = tried + rows.size, found + int(ok.sum())
