@@ -387,6 +387,24 @@ def _request(agent_path: Path, refs: list[Path], config: DistillConfig) -> dict:
     return {"method": METHOD, "start": str(agent_path), "reference": [str(r) for r in refs], **config.to_dict()}
 
 
+PAIR_KEYS = ("obs", "actions", "weights")
+
+
+def _relabelled(path: Path, start: Agent, actor, ref: Path, config: DistillConfig, log) -> dict:
+    """`relabel`'s pairs, kept in `path` (NumPy .npz, no pickle) and read back by a rerun: a round's
+    optimisation is the costly part, and the fits before it are deterministic."""
+    if path.exists():
+        with np.load(path, allow_pickle=False) as f:
+            log(f"distill: relabelled pairs of {ref} read back from {path}")
+            return {k: f[k] for k in f.files}
+    d = relabel(start, actor, ref, config.dagger_times_s, esc.CONFIG, log)
+    kept = {**{k: d[k] for k in PAIR_KEYS}, "kept": np.asarray(d["kept"]), "found": np.asarray(d["escapable"])}
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **kept)
+    tmp.replace(path)
+    return kept
+
+
 def _joined(parts: list[dict]) -> dict:
     """Several studies' data as one (the same scenario and domain: one environment flies them all)."""
     first = parts[0]
@@ -423,9 +441,11 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
                                f"or the same request")
         log(f"distill: {out} holds this distillation, done earlier")
         return {**saved, "paths": []}
+    request_path = out / "request.json"
     if out.exists() and any(out.iterdir()):
-        raise DistillError(f"{out} is not empty and holds no finished distillation: give a new --out (a distillation "
-                           f"stopped during its DAgger rounds starts again in a fresh folder)")
+        if not request_path.exists() or json.loads(request_path.read_text()) != request:
+            raise DistillError(f"{out} is not empty and holds no distillation of this request: give a new --out")
+        log(f"distill: {out} holds this distillation, unfinished: its relabelled pairs are reused")
     try:
         start = load_agent(agent_path)
     except ckpt.CheckpointError as err:
@@ -436,20 +456,24 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
     data = _joined([expert_data(start, r, log) for r in refs])
     if data["kept"] == 0:
         raise DistillError(f"--reference {', '.join(map(str, refs))}: the environment re-flies none of the escapes")
+    out.mkdir(parents=True, exist_ok=True)  # the request is sound: from here on the folder holds it
+    write_json(request_path, request)
     actor, record = fit(start.learner, start.params, start.obs_norm, data, config, log)
     for r in record:
         r["round"] = 0
-    train = data["batch"]
-    rounds = []
-    out.mkdir(parents=True, exist_ok=True)
+    train, rounds = data["batch"], []
+    pairs = {k: [data[k]] for k in PAIR_KEYS}
     for k in range(1, config.dagger_rounds + 1):
         before = rb.fly(with_actor(start, actor), data["env"], data["env_params"], train)
-        new = [relabel(start, actor, ref, config.dagger_times_s, esc.CONFIG, log) for ref in refs]
-        data = {**_joined([data] + new), "batch": train}
-        rounds.append({"round": k, "escapes_before": int(np.sum(before["escaped"])), "pairs": int(len(data["obs"])),
-                       "relabelled": sum(p["kept"] for p in new)})
-        actor, more = fit(start.learner, {**start.params, "actor": actor}, start.obs_norm, data,
-                          dataclasses.replace(config, fresh=False), log)
+        new = [_relabelled(out / f"relabel_round{k}_study{i}.npz", start, actor, ref, config, log)
+               for i, ref in enumerate(refs)]
+        for key in PAIR_KEYS:
+            pairs[key] += [d[key] for d in new]
+        rounds.append({"round": k, "escapes_before": int(np.sum(before["escaped"])),
+                       "pairs": int(sum(len(x) for x in pairs["obs"])), "relabelled": sum(int(d["kept"]) for d in new)})
+        actor, more = fit(start.learner, {**start.params, "actor": actor}, start.obs_norm,
+                          {key: np.concatenate(pairs[key]) for key in PAIR_KEYS}, dataclasses.replace(config, fresh=False),
+                          log)
         record += [{**r, "epoch": r["epoch"] + k * config.epochs, "round": k} for r in more]
         save_refined(out, start, actor, {"method": METHOD, "request": request, "rounds": rounds, "done": False})
         log(f"distill DAgger round {k}/{config.dagger_rounds}: {rounds[-1]['relabelled']} continuations relabelled, "
