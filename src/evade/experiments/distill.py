@@ -88,6 +88,9 @@ class DistillConfig:
     pairs join the data and the fit continues (epochs again); 0: behaviour cloning alone."""
     dagger_times_s: tuple[float, ...] = (2.0, 5.0)
     """The times of the policy's flights from which the relabelling optimises."""
+    dagger_margin_m: float = 0.0
+    """The relabelling's escapes keep this much more than the capture radius (the optimiser's escape
+    test at R_c + margin): the optima from the policy's states otherwise ride R_c."""
 
     def __post_init__(self):
         for name in ("epochs", "batch_size"):
@@ -106,11 +109,16 @@ class DistillConfig:
         if not times or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) and t > 0
                                 for t in times):
             raise ValueError(f"dagger_times_s = {times!r} must be one or more positive times (s)")
+        m = self.dagger_margin_m
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not (math.isfinite(m) and m >= 0):
+            raise ValueError(f"dagger_margin_m = {m!r} must be a distance >= 0 (m)")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         if not self.dagger_rounds:  # behaviour cloning alone: the request of the runs before DAgger
             del d["dagger_rounds"], d["dagger_times_s"]
+        if not self.dagger_margin_m:
+            del d["dagger_margin_m"]
         return d
 
 
@@ -260,13 +268,14 @@ def _record(learner, env, env_params, params, norm, keys, obs, states, n: int):
 
 
 def relabel(start: Agent, actor, ref_dir: str | Path, times_s: tuple[float, ...], config: esc.EscapabilityConfig,
-            log: Callable[[str], None]) -> dict:
+            log: Callable[[str], None], margin_m: float = 0.0) -> dict:
     """DAgger's relabelling: the policy (start with `actor`) flies the study's escapable
     engagements; from its state at each of `times_s` (where it is still flying) the optimiser finds
     the best escape from there on (`escapability.optimise_states`: the full pull-up from that state,
     the policy's own continuation as a warm start, random starts), and the pairs are the
     observations of the policy's flight up to that time followed by the optimum's, labelled from
-    that time on. `expert_data`'s form: the pairs of every continuation that escapes."""
+    that time on; with `margin_m` the optimiser's escapes keep R_c + margin_m. `expert_data`'s form:
+    the pairs of every continuation that escapes."""
     study = _study(start, ref_dir)
     env, env_params, batch = study["env"], study["env_params"], study["batch"]
     scenario, n = start.scenario, config.horizon_steps
@@ -277,6 +286,7 @@ def relabel(start: Agent, actor, ref_dir: str | Path, times_s: tuple[float, ...]
     _, base, per_row_all, _ = rb.engagements(scenario, study["domain"], study["samples"], study["seed"], 0,
                                              study["samples"])
     per_row_all = jax.tree_util.tree_map(lambda x: np.asarray(x)[study["chosen"]], per_row_all)
+    base = base._replace(capture_radius_m=base.capture_radius_m + margin_m)  # the optimiser's escape test
     cmds = np.asarray(states.efv_cmd)  # (n, B, 2): states[k] is after step k, its command in force over k
     ended = np.asarray(outcome.steps)
     rate = float(env_params.engagement.efv_rate_limit_rad)
@@ -397,7 +407,7 @@ def _relabelled(path: Path, start: Agent, actor, ref: Path, config: DistillConfi
         with np.load(path, allow_pickle=False) as f:
             log(f"distill: relabelled pairs of {ref} read back from {path}")
             return {k: f[k] for k in f.files}
-    d = relabel(start, actor, ref, config.dagger_times_s, esc.CONFIG, log)
+    d = relabel(start, actor, ref, config.dagger_times_s, esc.CONFIG, log, config.dagger_margin_m)
     kept = {**{k: d[k] for k in PAIR_KEYS}, "kept": np.asarray(d["kept"]), "found": np.asarray(d["escapable"])}
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **kept)
