@@ -24,11 +24,19 @@ either side. A study of a scenario that differs from the agent's only in a large
 that much more distance, a margin for the policy's errors. (`--margin-m` is not such a margin: the
 study still keeps the fastest iterate above R_c.)
 
+DAgger-style relabelling (`dagger_rounds` > 0, `relabel`): the fitted policy flies the study's
+engagements, the study's optimiser (`escapability.optimise_states`) finds the best escape from the
+policy's state at each of `dagger_times_s` (with `dagger_margin_m`, one that keeps R_c + margin),
+those continuations are flown after the policy's own first steps and labelled from there, and the
+fit continues on all pairs; round after round.
+
 Outputs in --out: `checkpoint.msgpack` (the start's checkpoint with the actor replaced,
-`meta["refined"]` the request and the summary), `run.json`, `distill.csv`/`.md` (the loss per epoch)
-and `distill.json` (the summary: the data, the fit, and the distilled policy flown through the
-training engagements beside the expert). A rerun with the same request returns the saved result;
-another request in the same folder is refused.
+`meta["refined"]` the request and the summary; rewritten after every DAgger round), `run.json`,
+`request.json`, `relabel_roundK_studyI.npz` (a round's relabelled pairs), `distill.csv`/`.md` (the
+loss per epoch and round) and `distill.json` (the summary: the data, the fit, the rounds, and the
+distilled policy flown through the training engagements beside the expert). A rerun with the same
+request returns the saved result, or, for an unfinished one, fits again (deterministically) and
+reuses the rounds' relabelled pairs; another request in the same folder is refused.
 """
 
 from __future__ import annotations
