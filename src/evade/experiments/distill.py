@@ -181,7 +181,8 @@ def _expert_radius(theirs, scenario, ref_dir: Path) -> float:
     mine = json.loads(json.dumps(scenario.config.to_dict()))
     try:
         radius = float(theirs["simulation"]["capture_radius_m"])
-        rest = {**theirs, "simulation": {**theirs["simulation"], "capture_radius_m": mine["simulation"]["capture_radius_m"]}}
+        mine_radius = mine["simulation"]["capture_radius_m"]
+        rest = {**theirs, "simulation": {**theirs["simulation"], "capture_radius_m": mine_radius}}
     except (KeyError, TypeError, ValueError):
         raise DistillError(f"--reference {ref_dir}: its request's scenario is not readable") from None
     if rest != mine:
@@ -320,14 +321,16 @@ def relabel(start: Agent, actor, ref_dir: str | Path, times_s: tuple[float, ...]
             answers.append(esc.optimise_states(scenario, base, per_row, init, np.arange(lo, lo + size) + 7919 * t,
                                                config, pad(warm), None, hi - lo))
             blocks_left = -(-(rows.size - hi) // size)
-            log(f"distill relabel at {t_s:g} s: states {lo}-{hi - 1} of {rows.size} optimised in {time.time() - tb:.0f} s, "
-                f"{int(answers[-1]['escapable'].sum())} escapes found; ETA {blocks_left * (time.time() - tb):.0f} s for this time")
+            took = time.time() - tb
+            log(f"distill relabel at {t_s:g} s: states {lo}-{hi - 1} of {rows.size} optimised in {took:.0f} s, "
+                f"{int(answers[-1]['escapable'].sum())} escapes found; ETA {blocks_left * took:.0f} s for this time")
         ok = np.concatenate([a["escapable"] for a in answers])
         schedules = [s for a in answers for s in a["schedules"]]
         tried, found = tried + rows.size, found + int(ok.sum())
         per_time.append({"t_s": t_s, "flying": int(rows.size), "found": int(ok.sum()),
                          "own_escapes": int(np.asarray(outcome.escaped)[rows].sum())})
-        log(f"distill relabel at {t_s:g} s: {rows.size} flights still flying, an escape from there found for {int(ok.sum())} "
+        log(f"distill relabel at {t_s:g} s: {rows.size} flights still flying, an escape from there found for "
+            f"{int(ok.sum())} "
             f"(the policy's own continuation escapes {int(np.asarray(outcome.escaped)[rows].sum())})")
         keep = rows[ok]
         if keep.size == 0:
@@ -490,13 +493,13 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
         rounds.append({"round": k, "escapes_before": int(np.sum(before["escaped"])),
                        "pairs": int(sum(len(x) for x in pairs["obs"])), "relabelled": sum(int(d["kept"]) for d in new)})
         actor, more = fit(start.learner, {**start.params, "actor": actor}, start.obs_norm,
-                          {key: np.concatenate(pairs[key]) for key in PAIR_KEYS}, dataclasses.replace(config, fresh=False),
-                          log)
+                          {key: np.concatenate(pairs[key]) for key in PAIR_KEYS},
+                          dataclasses.replace(config, fresh=False), log)
         record += [{**r, "epoch": r["epoch"] + k * config.epochs, "round": k} for r in more]
         save_refined(out, start, actor, {"method": METHOD, "request": request, "rounds": rounds, "done": False})
         log(f"distill DAgger round {k}/{config.dagger_rounds}: {rounds[-1]['relabelled']} continuations relabelled, "
-            f"{rounds[-1]['pairs']} pairs in all; the policy escaped {rounds[-1]['escapes_before']} of {len(train.keys)} "
-            f"training engagements before it")
+            f"{rounds[-1]['pairs']} pairs in all; the policy escaped {rounds[-1]['escapes_before']} of "
+            f"{len(train.keys)} training engagements before it")
     o = rb.fly(with_actor(start, actor), data["env"], data["env_params"], train)
     escaped = np.asarray(o["escaped"], bool)
     v = np.asarray(o["residual_velocity_mps"])
