@@ -175,20 +175,3 @@ def test_distilling_the_pull_up_gives_it_back(study, scenario, tmp_path, capsys)
         assert msg in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
-
-def test_relabelling_from_the_policys_states(study, scenario):
-    """DAgger's relabelling (a tiny optimiser): from each state of the policy's flights still flying
-    at t, an escape is found at least wherever the policy's own continuation escapes (it is a warm
-    start, never lost); every continuation found, flown through the environment after the policy's
-    own first t steps, escapes; each continuation's pairs weigh 1 in all, and every label is an
-    action in [-1, 1]."""
-    out, _ = study
-    start = load_agent(START)
-    tiny = esc.EscapabilityConfig(starts=2, iterations=(2, 1), block_engagements=2)
-    data = ds.relabel(start, start.params["actor"], out, (2.0,), tiny, lambda s: None)
-    (t,) = data["times"]
-    assert t["flying"] >= t["found"] >= t["own_escapes"]
-    assert data["kept"] == data["escapable"] == t["found"] > 0
-    assert data["weights"].sum() == pytest.approx(data["kept"])
-    assert data["steps"] == len(data["obs"]) == len(data["actions"])
-    assert np.all(np.abs(data["actions"]) <= 1.0)

@@ -328,3 +328,24 @@ def test_the_side_by_side_of_reproduce(study, scenario, tmp_path):
         assert rows[label]["escapable escaped"] == f"{want['escapable_escaped']} of {want['escapable']}"
         assert float(rows[label]["escape rate"]) == pytest.approx(cols["escaped"].mean())
         assert (tmp_path / rb.safe_label(label) / "reference_heatmap.png").is_file()
+
+
+def test_relabelling_from_the_policys_states(study, scenario):
+    """DAgger's relabelling (evade.experiments.distill.relabel) on this study, with the study's own
+    optimiser (its compiled programs shared): from each state of the policy's flights still flying
+    at t, an escape is found at least wherever the policy's own continuation escapes (it is a warm
+    start, never lost); every continuation found, flown through the environment after the policy's
+    own first t steps, escapes; each continuation's pairs weigh 1 in all, and every label is an
+    action in [-1, 1]."""
+    from evade.experiments import distill as ds
+    from evade.learners.registry import load_agent
+
+    out, _ = study
+    start = load_agent(AGENT)
+    data = ds.relabel(start, start.params["actor"], out, (2.0,), TINY, lambda s: None)
+    (t,) = data["times"]
+    assert t["flying"] >= t["found"] >= t["own_escapes"]
+    assert data["kept"] == data["escapable"] == t["found"] > 0
+    assert data["weights"].sum() == pytest.approx(data["kept"])
+    assert data["steps"] == len(data["obs"]) == len(data["actions"])
+    assert np.all(np.abs(data["actions"]) <= 1.0)
