@@ -425,9 +425,15 @@ def cmd_refine_robust(args) -> int:
         result = robust_es(Path(args.out), args.agent, config, log=_log)
     except RobustESError as err:
         raise UsageError(str(err)) from err
+    return _report(args, result, ("best_escapes", "engagements", "best_mean_velocity_mps", "generations_done"))
+
+
+def _report(args, result: dict, keys: tuple[str, ...]) -> int:
+    """A search's written files logged, then its headline keys on stdout (one JSON object with --json,
+    else one `key: value` line each)."""
     for p in result["paths"]:
         _log(f"wrote {p}")
-    report = {k: result[k] for k in ("best_escapes", "engagements", "best_mean_velocity_mps", "generations_done")}
+    report = {k: result[k] for k in keys}
     if args.json:
         _print_json({**report, "out": args.out})
     else:
@@ -448,19 +454,8 @@ def cmd_distill(args) -> int:
         result = distill(Path(args.out), args.agent, args.reference, config, log=_log)
     except DistillError as err:
         raise UsageError(str(err)) from err
-    for p in result["paths"]:
-        _log(f"wrote {p}")
-    report = {k: result[k] for k in DISTILL_KEYS}
-    if args.json:
-        _print_json({**report, "out": args.out})
-    else:
-        for k, v in report.items():
-            print(f"{k}: {v}")
-    return 0
-
-
-DISTILL_KEYS = ("escapable", "expert_escapes_kept", "steps", "expert_velocity_mean_mps", "final_loss",
-                "training_escapes", "training_velocity_mean_mps")
+    return _report(args, result, ("escapable", "expert_escapes_kept", "steps", "expert_velocity_mean_mps",
+                                  "final_loss", "training_escapes", "training_velocity_mean_mps"))
 
 
 def cmd_refine_sweep(args) -> int:
