@@ -155,6 +155,72 @@ def test_domain_errors_name_the_field():
     assert Domain.from_dict(Domain().to_dict()) == Domain()
 
 
+def test_observation_options_append_the_pursuer(scenario):
+    """`EscapeEnv(observation=...)`: the paper's 8 features bitwise unchanged, then the PFV's angles over
+    its command limit (with the observation noise's std times their magnitude) or the episode's N', b
+    and lag over their scales (env.OBSERVATIONS)."""
+    keys = jax.random.split(jax.random.PRNGKey(11), 2000)
+    limit = float(scenario.params.pfv_command_limit_rad)
+    for domain in (Domain(obs_noise_std=(0.0, 0.0)), Domain(obs_noise_std=(0.05, 0.05))):
+        paper_env = EscapeEnv(domain=domain)
+        params = paper_env.default_params(scenario)
+        paper, _ = jax.vmap(paper_env.reset, in_axes=(0, None))(keys, params)
+        seen = {}
+        for name, extra in (("manoeuvre", 2), ("oracle", 3)):
+            env = EscapeEnv(domain=domain, observation=name)
+            assert env.obs_size == 8 + extra and env != paper_env and hash(env) != hash(paper_env)
+            obs, states = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+            np.testing.assert_array_equal(obs[:, :8], paper)  # the noise of the paper's features: the same draws
+            seen[name] = (np.asarray(obs[:, 8:], np.float64), states)
+        angles = np.asarray(scenario.initial_state.pfv_cmd) / limit  # every reset starts from it
+        assert np.linalg.norm(angles) > 0.05
+        got, _ = seen["manoeuvre"]
+        if domain.noisy:  # isotropic, std 0.05 of the angles' magnitude
+            err = (got - angles) / np.linalg.norm(angles)
+            assert np.std(err) == pytest.approx(0.05, rel=0.06) and abs(np.mean(err)) < 0.004
+        else:
+            np.testing.assert_allclose(got, np.broadcast_to(angles, got.shape), rtol=1e-6)
+        got, states = seen["oracle"]
+        draw = states.episode
+        want = np.stack([np.asarray(draw.nav_ratio) / 6.0, np.asarray(draw.gravity_compensation),
+                         np.asarray(draw.pfv_lag_s) / 0.3], axis=1)
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+        assert got[:, 0].min() >= 3.0 / 6.0 - 1e-6 and got[:, 0].max() <= 1.0 + 1e-6  # N' in (3, 6)
+        assert set(np.unique(got[:, 1])) == {0.0, 1.0} and got[:, 2].max() <= 1.0 + 1e-6
+    # Without a domain the oracle sees the calibrated pursuer: N' 5, b 1, no lag.
+    obs, _ = EscapeEnv(observation="oracle").reset(jax.random.PRNGKey(0), EscapeEnv().default_params(scenario))
+    np.testing.assert_allclose(np.asarray(obs[8:]), [5.0 / 6.0, 1.0, 0.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="observation 'radar'; allowed: paper, manoeuvre, oracle"):
+        EscapeEnv(observation="radar")
+
+
+def test_the_config_decides_what_the_actor_observes(scenario, tmp_path):
+    """A learner's `observation` is its environment's, its actor's input, its recorded config (absent
+    for the paper's, so older runs read as they were), what a loaded agent flies and what exports."""
+    from evade.experiments import export
+
+    config = PPOConfig(arch=(16, 16), num_envs=2, rollout_steps=8, total_steps=16, observation="oracle")
+    learner = PPO(config, EscapeEnv(domain=Domain()))
+    assert learner.env == EscapeEnv(domain=Domain(), observation="oracle") and learner.env.obs_size == 11
+    assert "observation" not in PPOConfig().to_dict() and config.to_dict()["observation"] == "oracle"
+    assert PPOConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="ppo.observation = 'sonar'"):
+        PPOConfig(observation="sonar")
+    schedule = LRSchedule(jnp.float32(1e-3), jnp.float32(2.0))
+    ts = learner.init(jax.random.PRNGKey(0), learner.env.default_params(scenario), schedule)
+    assert ts.obs_norm.mean.shape == (11,)
+    meta = {"run": {"algo": "ppo", "config": config.to_dict(), "lr0": 1e-3, "k": 2.0, "seed": 0,
+                    "scenario": scenario.config.to_dict()}}
+    ckpt.save(tmp_path / ckpt.FILENAME, ts, meta)
+    write_run_domain(tmp_path, Domain())
+    loaded = load_agent(tmp_path)
+    assert loaded.learner.env == EscapeEnv(observation="oracle")
+    env, params = rb.environment(Domain(), scenario, loaded.learner.env.observation)
+    assert rb.sample(env, params, 3, 0).obs.shape == (3, 11)
+    arrays = export.actor_arrays(loaded.learner, loaded.params, loaded.obs_norm)
+    assert arrays.weights[0].shape[0] == 11 and arrays.obs_mean.shape == (11,)
+
+
 # --- flying a policy over samples --------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -171,7 +171,8 @@ def cmd_train(args) -> int:
                   f"updates of {config.batch_size}{data})")
     _log(f"evade train {algo}: arch {','.join(map(str, config.arch))}{default_arch}{critic}, lr0 {config.lr0:g}, "
          f"k {config.k:g}, {steps}, seed {args.seed}"
-         f"{', randomised (docs/robustness.md)' if env is not None else ''} -> {args.out}")
+         f"{', randomised (docs/robustness.md)' if env is not None else ''}"
+         f"{f', observing {config.observation}' if config.observation != 'paper' else ''} -> {args.out}")
     try:
         result = train_run(Path(args.out), learner, scenario, config.schedule, args.seed, resume=args.resume,
                            checkpoint_every=args.checkpoint_every, eval_every=eval_every or None, log=_log)

@@ -6,7 +6,8 @@ gymnax-style: an `EscapeEnv` holds only static settings (the virtual engagement'
 jittable and vmappable, and the parameters are data, so a batch of environments may differ in them.
 
 - Observation (8, float32): relative position and velocity of the EFV from the PFV in launch axes and
-  the commands (alpha, heel), each divided by its scale (2000 m, 200 m/s, 16 deg, 90 deg).
+  the commands (alpha, heel), each divided by its scale (2000 m, 200 m/s, 16 deg, 90 deg). Beyond the
+  paper, `EscapeEnv(observation=...)` appends what the pursuer does (OBSERVATIONS).
 - Action (2,) in [-1, 1]: the change of (alpha, heel) as a fraction of the rate limit. Zero keeps the
   commands.
 - Reward (paper eqs. 9-13): R_f at the end, plus per step R_pe + R_pv, each with its weight.
@@ -41,6 +42,17 @@ from evade.physics import vec
 
 OBS_SIZE = 8
 ACTION_SIZE = 2
+
+OBSERVATIONS = {"paper": 0, "manoeuvre": 2, "oracle": 3}
+"""What the agent observes, by name, and how many features each appends to the paper's 8 (our options,
+docs/robustness.md, "What the policy observes"):
+- paper (default): the 8 above;
+- manoeuvre: and the PFV's angles of attack and sideslip flown over the last step (PN's commands
+  through its lag), each over the PFV's command limit, with the observation noise's std times their
+  magnitude: the pursuer's manoeuvre, which a tracking filter estimates from the pursuer's history;
+- oracle: and the episode's pursuer itself, N' / 6, b and the lag / 0.3 s, exact: what a law that
+  knew its pursuer could do, an upper bound for the hidden-pursuer laws, not a sensor."""
+ORACLE_SCALES = (6.0, 1.0, 0.3)
 
 FINAL_PAPER, FINAL_MARGIN, FINAL_LAGRANGE = 0, 1, 2
 FINAL_MODES = {"paper": FINAL_PAPER, "margin": FINAL_MARGIN, "lagrange": FINAL_LAGRANGE}
@@ -208,21 +220,39 @@ class EscapeEnv:
     """The escape-and-pursuit environment. Hashable and static: pass it to jit as a static argument
     or close over it."""
 
-    def __init__(self, virtual: VirtualConfig | None = None, domain: randomize.Domain | None = None):
+    def __init__(self, virtual: VirtualConfig | None = None, domain: randomize.Domain | None = None,
+                 observation: str = "paper"):
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation {observation!r}; allowed: {', '.join(OBSERVATIONS)}")
         self.virtual = virtual if virtual is not None else VirtualConfig()
         self.domain = domain
+        self.observation = observation
+
+    def _key(self):
+        return self.virtual, self.domain, self.observation
 
     def __hash__(self):
-        return hash((self.virtual, self.domain))
+        return hash(self._key())
 
     def __eq__(self, other):
-        return isinstance(other, EscapeEnv) and (other.virtual, other.domain) == (self.virtual, self.domain)
+        return isinstance(other, EscapeEnv) and other._key() == self._key()
 
     def __repr__(self):
-        return f"EscapeEnv({self.virtual})" if self.domain is None else f"EscapeEnv({self.virtual}, {self.domain})"
+        parts = [repr(self.virtual)] + ([repr(self.domain)] if self.domain is not None else [])
+        parts += [f"observation={self.observation!r}"] if self.observation != "paper" else []
+        return f"EscapeEnv({', '.join(parts)})"
 
     num_actions = ACTION_SIZE
-    obs_size = OBS_SIZE
+
+    @property
+    def obs_size(self) -> int:
+        return OBS_SIZE + OBSERVATIONS[self.observation]
+
+    def observing(self, observation: str) -> "EscapeEnv":
+        """This environment with another observation (itself when it is the same)."""
+        if observation == self.observation:
+            return self
+        return EscapeEnv(self.virtual, self.domain, observation)
 
     def default_params(self, scenario, reward: RewardParams | None = None,
                        randomization: randomize.RandomizationParams | None = None,
@@ -269,7 +299,7 @@ class EscapeEnv:
         eng = randomize.initial_state(key, params.engagement, params.initial, params.randomization)
         if self.domain is None:
             state = EnvState(eng, params.initial_prospective, params.initial_potential, jnp.zeros((), bool))
-            return observation(params, eng), state
+            return self._observe(key, params, state, eng), state
         draw = randomize.draw_episode(jax.random.fold_in(key, 1), params.engagement, params.episode)
         return self.start(jax.random.fold_in(key, 2), params, eng, draw)
 
@@ -296,9 +326,24 @@ class EscapeEnv:
         return randomize.apply_episode(params.engagement, state.episode, params.episode, self.domain.lagged)
 
     def _observe(self, key, params: EnvParams, state, engagement: EngagementState):
-        if self.domain is None or not self.domain.noisy:  # static: no noise, none compiled
-            return observation(params, engagement)
-        return noisy_observation(key, params, engagement, state.episode.obs_noise_std)
+        noisy = self.domain is not None and self.domain.noisy  # static: without noise none is compiled
+        obs = (noisy_observation(key, params, engagement, state.episode.obs_noise_std) if noisy
+               else observation(params, engagement))
+        if self.observation == "manoeuvre":
+            angles = engagement.pfv_cmd
+            if noisy:  # its own stream: the paper's features keep their draws bitwise
+                std = state.episode.obs_noise_std
+                noise = std * vec.norm(angles) * jax.random.normal(jax.random.fold_in(key, 7), (2,), jnp.float64)
+                angles = jnp.where(std <= 0.0, angles, angles + noise)
+            extra = angles / params.engagement.pfv_command_limit_rad
+        elif self.observation == "oracle":
+            draw = state.episode if self.domain is not None else randomize.nominal_episode(params.engagement,
+                                                                                          params.episode)
+            extra = jnp.stack([draw.nav_ratio, jnp.asarray(draw.gravity_compensation, jnp.float64),
+                               draw.pfv_lag_s]) / jnp.asarray(ORACLE_SCALES)
+        else:
+            return obs
+        return jnp.concatenate([obs, extra.astype(jnp.float32)])
 
     def step(self, key, state: EnvState, action, params: EnvParams, refresh=True):
         """One step of Fig. 3 with the agent's action as stage 1. Not auto-resetting (see

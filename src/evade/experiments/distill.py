@@ -210,7 +210,7 @@ def _study(start: Agent, ref_dir: str | Path) -> dict:
     except (KeyError, TypeError, ValueError) as err:
         raise DistillError(f"--reference {ref_dir}: its request's domain is not readable ({err})") from None
     samples, seed = int(request["samples"]), int(request["seed"])
-    env, env_params = rb.environment(domain, start.scenario)
+    env, env_params = rb.environment(domain, start.scenario, start.learner.env.observation)
     chosen = np.flatnonzero(columns["escapable"])
     if chosen.size == 0:
         raise DistillError(f"--reference {ref_dir}: no escapable engagement to learn from")

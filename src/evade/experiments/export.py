@@ -1,7 +1,8 @@
 """Deployment: a trained agent's actor alone, as ONNX or as a NumPy .npz, mapping the raw 8-number
 observation of the environment (scenario page, "The learning interface": relative position / 2000 m,
 relative velocity / 200 m/s, alpha / 16 deg, heel / 90 deg) to the deterministic action in [-1, 1]^2,
-the change of (alpha, heel) as a fraction of the 0.01 deg per-step rate limit.
+the change of (alpha, heel) as a fraction of the 0.01 deg per-step rate limit. (An agent trained with
+an observation option, evade.environment.env.OBSERVATIONS, takes its longer observation.)
 
 What the exported actor contains is exactly what `learner.act(params, obs_norm, obs)` computes:
 - PPO: the running observation normalisation (obs - mean) / sqrt(var + 1e-8) when the run used it,
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from evade.files import atomic_write
-from evade.environment.env import ACTION_SIZE, OBS_SIZE
+from evade.environment.env import ACTION_SIZE
 
 FORMATS = ("onnx", "npz")
 ONNX_OPSET = 17
@@ -46,8 +47,8 @@ class ActorArrays:
 
     weights: list  # (in, out) float32 each
     biases: list  # (out,) float32 each
-    obs_mean: np.ndarray  # (8,) float32; zeros when the run did not normalise
-    obs_std: np.ndarray  # (8,) float32, sqrt(var + 1e-8); ones when the run did not normalise
+    obs_mean: np.ndarray  # (obs_size,) float32; zeros when the run did not normalise
+    obs_std: np.ndarray  # (obs_size,) float32, sqrt(var + 1e-8); ones when the run did not normalise
     output: str  # "clip" or "tanh"
     meta: dict = field(default_factory=dict)
 
@@ -76,8 +77,9 @@ def actor_arrays(learner, params: dict, obs_norm=None, meta: dict | None = None)
 
     layers = _dense_layers(params["actor"])
     weights, biases = [w for w, _ in layers], [b for _, b in layers]
-    mean = np.zeros(OBS_SIZE, np.float32)
-    std = np.ones(OBS_SIZE, np.float32)
+    obs_size = learner.env.obs_size  # the paper's 8, or more with an observation option
+    mean = np.zeros(obs_size, np.float32)
+    std = np.ones(obs_size, np.float32)
     if isinstance(learner, PPO):
         output = "clip"
         if learner.config.normalize_obs:
@@ -94,9 +96,9 @@ def actor_arrays(learner, params: dict, obs_norm=None, meta: dict | None = None)
         output = "tanh"
     else:
         raise ExportError(f"cannot export a {type(learner).__name__}: PPO, SAC and DDPG actors only")
-    if weights[0].shape[0] != OBS_SIZE or weights[-1].shape[1] != ACTION_SIZE:
+    if weights[0].shape[0] != obs_size or weights[-1].shape[1] != ACTION_SIZE:
         raise ExportError(f"the actor maps {weights[0].shape[0]} -> {weights[-1].shape[1]}, not "
-                          f"{OBS_SIZE} -> {ACTION_SIZE}")
+                          f"{obs_size} -> {ACTION_SIZE}")
     return ActorArrays(weights, biases, mean, std, output, dict(meta or {}))
 
 
@@ -147,7 +149,7 @@ def onnx_model(actor: ActorArrays):
         nodes.append(helper.make_node("Tanh", [x], ["action"]))
     graph = helper.make_graph(
         nodes, "evade_actor",
-        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", OBS_SIZE])],
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", len(actor.obs_mean)])],
         [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", ACTION_SIZE])],
         initializer=inits,
     )

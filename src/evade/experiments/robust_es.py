@@ -208,7 +208,7 @@ def robust_es(out: Path, agent_path: str | Path, config: RobustESConfig = Robust
     if start.algo != "ppo":
         raise RobustESError(f"{agent_path}: a {start.algo} agent; the robust search refines PPO actors")
     request = _request(Path(agent_path), config)
-    env, env_params = rb.environment(Domain(), start.scenario)
+    env, env_params = rb.environment(Domain(), start.scenario, start.learner.env.observation)
     std = es.std_from_sigma(config.sigma)
     resumed = _resume(out, request, start)
     if resumed is None:

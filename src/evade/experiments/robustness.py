@@ -80,8 +80,10 @@ class Engagements(NamedTuple):
     geometry: jnp.ndarray  # (n, 7)
 
 
-def environment(domain: Domain, scenario) -> tuple[EscapeEnv, EnvParams]:
-    env = EscapeEnv(domain=domain)
+def environment(domain: Domain, scenario, observation: str = "paper") -> tuple[EscapeEnv, EnvParams]:
+    """The randomised environment over `domain` and its parameters; `observation` what the agent that
+    flies it observes (its config's)."""
+    env = EscapeEnv(domain=domain, observation=observation)
     return env, env.default_params(scenario)
 
 
@@ -300,7 +302,7 @@ def fly_block(agent: Agent, domain: Domain, lo: int, hi: int, samples: int = 0, 
     """A unit of work: engagements lo..hi-1 of the sample (`samples`, `seed`) or, with `shape`, of the
     grid, flown by the agent; their columns of robustness.csv (DRAWN_COLUMNS and the outcome), as
     numpy arrays."""
-    env, params = environment(domain, agent.scenario)
+    env, params = environment(domain, agent.scenario, agent.learner.env.observation)
     batch = (grid(env, params, agent.scenario, shape, lo, hi) if shape is not None
              else sample(env, params, samples, seed, lo, hi))
     return {**drawn(params, batch, lo), **fly(agent, env, params, batch)}

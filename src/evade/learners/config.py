@@ -20,7 +20,7 @@ from typing import ClassVar
 
 import jax.numpy as jnp
 
-from evade.environment.env import FINAL_MODES, PV_MODES
+from evade.environment.env import FINAL_MODES, OBSERVATIONS, PV_MODES
 from evade.learners.common import LearningRateSchedule
 
 MAX_LAYER = 4096
@@ -83,6 +83,10 @@ class LearnerConfig:
     """Added to the terminal reward of every escape (not a crash), beyond the paper (0: eq. 10 alone).
     Over a distribution of engagements eq. 10 trades 1 % of escapes for about 0.6 m/s of mean speed;
     a bonus B makes it (10 v + B) / 10 per unit escape rate: escape-first training."""
+    observation: str = field(default="paper", metadata={"choices": OBSERVATIONS})
+    """What the actor observes (evade.environment.env.OBSERVATIONS): paper (its 8 features), manoeuvre
+    (and the pursuer's angles of attack and sideslip) or oracle (and the pursuer's N', b and lag, an
+    upper bound); the learner's environment observes it."""
     lr0: float = field(default=1e-3, compare=False)
     """l_B of eq. 14, l_C = l_B ((S_T - S_E) / S_T)^k (Table 2: 1e-3 or 1e-4)."""
     k: float = field(default=2.0, compare=False)
@@ -109,6 +113,8 @@ class LearnerConfig:
             raise ValueError(f"{n}.total_steps = {self.total_steps} is less than one update ({self.batch_size})")
         if self.pv_mode not in PV_MODES:
             raise ValueError(f"{n}.pv_mode = {self.pv_mode!r}; allowed: {', '.join(PV_MODES)}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"{n}.observation = {self.observation!r}; allowed: {', '.join(OBSERVATIONS)}")
         if self.final_mode not in FINAL_MODES:
             raise ValueError(f"{n}.final_mode = {self.final_mode!r}; allowed: {', '.join(FINAL_MODES)}")
         if self.final_mode == "lagrange" and not self.moves_multiplier:
@@ -152,6 +158,8 @@ class LearnerConfig:
         if not schedule:
             for name in SCHEDULE_FIELDS:
                 d.pop(name)
+        if d["observation"] == "paper":  # the default: the config runs recorded before the option
+            del d["observation"]
         return d
 
     @classmethod

@@ -158,7 +158,7 @@ class OffPolicy:
 
     def __init__(self, config: OffPolicyConfig, env: EscapeEnv):
         self.config = config
-        self.env = env
+        self.env = env.observing(config.observation)  # the config decides what the actor observes
 
     def __hash__(self):
         return hash((type(self), self.config, self.env))

@@ -228,7 +228,7 @@ class PPO:
 
     def __init__(self, config: PPOConfig, env: EscapeEnv):
         self.config = config
-        self.env = env
+        self.env = env.observing(config.observation)  # the config decides what the actor observes
         self.actor = GaussianActor(config.arch, init_log_std=config.init_log_std)
         self.critic = Critic(config.arch)
 
