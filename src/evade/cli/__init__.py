@@ -459,6 +459,22 @@ def cmd_distill(args) -> int:
                                   "final_loss", "training_escapes", "training_velocity_mean_mps"))
 
 
+def cmd_shield(args) -> int:
+    """`evade shield`: an agent flown with the run-time assurance shield over a robustness sample and
+    the nominal engagement (docs/robustness.md)."""
+    from evade.experiments.shield import ShieldConfig, ShieldError, shield
+
+    config = _build(ShieldConfig, args)
+    _log(f"evade shield: {args.agent}, {config.models} models, margin {config.margin_m:g} m, every "
+         f"{config.check_every} steps; {args.samples} engagements (seed {args.seed}) -> {args.out}")
+    try:
+        result = shield(args.agent, Path(args.out), args.samples, args.seed, config,
+                        Path(args.reference) if args.reference else None, log=_log)
+    except ShieldError as err:
+        raise UsageError(str(err)) from err
+    return _report(args, result, ("shield", "summary", "nominal") + (("reference",) if args.reference else ()))
+
+
 def cmd_refine_sweep(args) -> int:
     from evade.experiments.refine import RefineError, refine_sweep_paper, refine_sweep_strategies
     from evade.learners.checkpoint import CheckpointError
@@ -588,6 +604,7 @@ def commands() -> tuple[Command, ...]:
     from evade.experiments.escapability import EscapabilityConfig
     from evade.experiments.refine import RefineRequest
     from evade.experiments.robust_es import RobustESConfig
+    from evade.experiments.shield import ShieldConfig
     from evade.learners.ddpg import DDPGConfig
     from evade.learners.ppo import PPOConfig
     from evade.learners.sac import SACConfig
@@ -621,6 +638,9 @@ def commands() -> tuple[Command, ...]:
                 (opt.Optimize, OptimizeConfig)),
         Command(("robustness",), "a trained policy over a Monte Carlo sample of engagements, or a range x aspect "
                                  "grid (docs/robustness.md)", cmd_robustness, (opt.Robustness, opt.Backend)),
+        Command(("shield",), "an agent flown with a run-time assurance shield (the pull-up takes over when it "
+                             "must) over a robustness sample (docs/robustness.md)", cmd_shield,
+                (opt.Shield, ShieldConfig)),
         Command(("escapability",), "the best open-loop escape of every engagement of a robustness sample: which "
                                    "can be escaped, and how fast (docs/robustness.md)", cmd_escapability,
                 (opt.Escapability, EscapabilityConfig), frozenset({"polish_rounds"})),

@@ -232,6 +232,21 @@ class Distill(AgentPath, Out, Json):
 
 
 @dataclass(kw_only=True)
+class Shield(AgentPath, Json):
+    """`evade shield`'s own flags (the shield's are ShieldConfig's)."""
+
+    samples: int = field(default=rb.DEFAULT_SAMPLES, metadata={"metavar": "N"})
+    """Engagements: the ones `evade robustness --samples N --seed S` flies."""
+    seed: int = field(default=rb.DEFAULT_SEED, metadata={"range": (0, MAX_SEED)})
+    """Seed of the sample (as `evade robustness --seed`)."""
+    out: str = field(default="shield", metadata={"metavar": "DIR", "output": "dir"})
+    """Output folder."""
+    reference: str | None = field(default=None, metadata={"metavar": "DIR"})
+    """An `evade escapability` study of the same sample (--out of it): the shielded agent against the
+    per-engagement optimum (robustness_reference.md)."""
+
+
+@dataclass(kw_only=True)
 class Escapability(Scenario, Json):
     samples: int = field(default=rb.DEFAULT_SAMPLES, metadata={"metavar": "N"})
     """Engagements: the ones `evade robustness --samples N --seed S` flies."""

@@ -221,7 +221,7 @@ def schedule_robustness(scenario, schedule: Schedule, out_dir: Path | None, samp
         o = jax.device_get(sim.run_batch(sim.broadcast(base, n)._replace(**per_row), initial, stacked))
         parts.append({**columns, **{k: np.asarray(v) for k, v in zip(sim.Outcome._fields, o)}})
     columns = {k: np.concatenate([p[k] for p in parts]) for k in COLUMNS}
-    return _write(columns, out_dir, "robustness", title or f"Robustness of an open-loop schedule: {samples} "
+    return write_columns(columns, out_dir, "robustness", title or f"Robustness of an open-loop schedule: {samples} "
                                                             f"engagements, seed {seed}")
 
 
@@ -328,14 +328,15 @@ def _fly(backend: Backend | None, studies: list[list[Unit]], log) -> list[dict]:
     return out
 
 
-def _write(columns: dict, out_dir: Path | None, stem: str, title: str) -> dict:
-    """The flown columns: <stem>.csv (a row per engagement) and <stem>_summary.{csv,md} into out_dir
-    (None: write nothing)."""
+def write_columns(columns: dict, out_dir: Path | None, stem: str, title: str,
+                  names: tuple[str, ...] = COLUMNS) -> dict:
+    """The flown columns: <stem>.csv (a row per engagement, the columns `names`) and
+    <stem>_summary.{csv,md} into out_dir (None: write nothing)."""
     outcomes = {k: columns[k] for k in sim.Outcome._fields}
     summary = summarize(outcomes)
     paths = []
     if out_dir is not None:
-        paths.append(write_rows(Path(out_dir) / f"{stem}.csv", columns))
+        paths.append(write_rows(Path(out_dir) / f"{stem}.csv", columns, names))
         paths += _write_summary(Path(out_dir) / f"{stem}_summary", summary, title)
     return {"summary": summary, "rows": columns, "outcomes": outcomes, "paths": paths}
 
@@ -354,7 +355,7 @@ def robustness(agent: Agent | str | Path, out_dir: Path | None, samples: int = D
         log(f"flying {samples} engagements (seed {seed}) with {agent.path}")
     (columns,) = _fly(backend, [_units(agent, domain or Domain(), samples, str(agent.path), samples=samples,
                                        seed=seed)], log)
-    return _write(columns, out_dir, "robustness", f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
+    return write_columns(columns, out_dir, "robustness", f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
 
 
 def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tuple[int, int] = GRID_SHAPE,
@@ -369,7 +370,7 @@ def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tupl
     if log:
         log(f"flying the {shape[0]}x{shape[1]} range x aspect grid with {agent.path}")
     (columns,) = _fly(backend, [_units(agent, domain, shape[0] * shape[1], str(agent.path), shape=tuple(shape))], log)
-    result = _write(columns, out_dir, "robustness_grid",
+    result = write_columns(columns, out_dir, "robustness_grid",
                     f"Robustness grid of {agent.path}: {shape[0]} ranges x {shape[1]} aspects")
     outcomes, paths = result["outcomes"], result["paths"]
     if out_dir is not None:
@@ -418,7 +419,7 @@ def compare_robustness(out_dir: Path, agents: dict[str, str | Path | Agent], sam
                            for label, agent in loaded.items()], log)
     results, table = {}, []
     for (label, agent), columns in zip(loaded.items(), flown):
-        r = _write(columns, out_dir / safe_label(label), "robustness",
+        r = write_columns(columns, out_dir / safe_label(label), "robustness",
                    f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
         nominal = evaluate_params(agent.learner, agent.scenario, agent.params, agent.obs_norm)
         s = r["summary"]
