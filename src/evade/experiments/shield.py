@@ -4,12 +4,13 @@
 The Simplex pattern of flight control: a fast but unverified controller (the agent's deterministic
 policy) flies while a verified backup can still recover, and the backup takes over, for good, when it
 could soon no longer. Here the backup is a pull-up held from the current state, the EFV's commands
-moving at their full rate in one of the directions of `BACKUPS` (the open-loop full pull-up of the
-robustness pages is the first, held from t_0). Every `check_every` steps the shield tries the
-policy's step, flies each backup from where it leads to its end against each pursuer model and
-keeps, per backup, the smallest evasion distance over the models (a crash counts as none); when even
-the best backup's falls below the capture radius plus `margin_m`, the policy's step is not taken and
-the backup found best at the previous check takes over from the current state, held to the end.
+moving at a fixed rate in one of the directions of `BACKUPS` (the first, from t_0, is the open-loop
+full pull-up of the robustness pages: alpha to 16 deg at its rate limit, the heel held). Every
+`check_every` steps the shield tries the policy's step, flies each backup from where it leads to its
+end against each pursuer model and keeps, per backup, the smallest evasion distance over the models (a crash counts as none) and the
+smallest residual velocity; the backup kept ready is the fastest of those that keep the capture
+radius plus `margin_m`. When none does, the policy's step is not taken and the backup kept ready at
+the previous check takes over from the current state, held to the end.
 With `check_every` 1 and the true pursuer this is a guarantee: every flight whose best backup keeps
 the margin at t_0 ends escaped with it (tests/test_shield.py). Checks further apart leave the
 policy's steps between them unverified, and a model that is not the true pursuer errs in its
@@ -45,8 +46,11 @@ from evade.environment.randomize import Domain
 from evade.experiments import robustness as rb
 from evade.learners.registry import Agent
 
-BACKUPS = ((1.0, -1.0), (1.0, 1.0), (1.0, 0.0))
-"""The backups' actions, each held to the end: alpha up at its rate with the heel down, up or held."""
+BACKUPS = ((1.0, 0.0), (0.75, 0.0), (1.0, -1.0), (1.0, 1.0))
+"""The backups' actions, each held to the end: alpha up at its full rate or at 3/4 of it with the
+heel held, and at its full rate with the heel down or up. (The 3/4 pull escapes some engagements of
+a pursuer without gravity compensation where every full pull is captured: a pull that is slower
+early keeps more speed for the end; measured on seed 1's sample, docs/robustness.md.)"""
 MODELS = ("envelope", "nominal", "true")
 
 
@@ -112,20 +116,19 @@ def _model_params(env, env_params, state, model) -> EngagementParams:
 
 
 def _predict(env, env_params, models, state):
-    """Per backup, the smallest predicted evasion distance over the models, and whether any crashed:
-    (B,) distances, (B,) crashed."""
+    """Per backup, over the models, the smallest predicted evasion distance (a crash counts as -inf) and
+    the smallest residual velocity: (B,) distances, (B,) velocities."""
     backups = jnp.asarray(BACKUPS)
 
     def one_model(model):
         ep = _model_params(env, env_params, state, model)
         o = jax.vmap(lambda a: backup_outcome(ep, state.engagement, a))(backups)
-        return o.evasion_distance_m, o.crashed
+        return jnp.where(o.crashed, -jnp.inf, o.evasion_distance_m), o.residual_velocity_mps
 
     if models is None:
-        d, c = one_model(None)
-        return d, c
-    d, c = jax.vmap(one_model)(models)
-    return d.min(axis=0), c.any(axis=0)
+        return one_model(None)
+    d, v = jax.vmap(one_model)(models)
+    return d.min(axis=0), v.min(axis=0)
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2))
@@ -146,9 +149,13 @@ def shielded_flight(learner, env, check_every: int, env_params, params, norm, mo
     predict = jax.vmap(lambda s: _predict(env, env_params, models, s))
 
     def best_of(state):
-        d, crashed = predict(state)
-        d = jnp.where(crashed, -jnp.inf, d)
-        return jnp.argmax(d, axis=1).astype(jnp.int32), jnp.max(d, axis=1)
+        """The backup to keep ready: the fastest of those that keep the margin, else the farthest;
+        and the largest distance (whether any keeps the margin)."""
+        d, v = predict(state)
+        safe = d >= threshold
+        fastest = jnp.argmax(jnp.where(safe, v, -jnp.inf), axis=1)
+        which = jnp.where(safe.any(axis=1), fastest, jnp.argmax(d, axis=1))
+        return which.astype(jnp.int32), jnp.max(d, axis=1)
 
     def hold(done, a, b):
         return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
