@@ -17,9 +17,9 @@ policy's steps between them unverified, and a model that is not the true pursuer
 prediction: the margin is for both.
 
 The pursuer models (`models`):
-- envelope (default): the corners of the domain's pursuer, N' and the lag at their bounds, b both
-  ways (8 models): the escape is predicted against every pursuer of the class, not the one flying;
-- nominal: the calibrated pursuer alone (N' 5, b 1, no lag);
+- nominal (default): the calibrated pursuer alone (N' 5, b 1, no lag): one prediction per backup;
+- envelope: the corners of the domain's pursuer, N' and the lag at their bounds, b both ways (8
+  models): the escape is predicted against every pursuer of the class, not the one flying;
 - true: the episode's own N', b and lag, an upper bound (an oracle, not a sensor).
 
 Like the pursuer's, the shield's state is the true engagement state: a perfect tracker (the
@@ -51,7 +51,7 @@ BACKUPS = ((1.0, 0.0), (0.75, 0.0), (1.0, -1.0), (1.0, 1.0))
 heel held, and at its full rate with the heel down or up. (The 3/4 pull escapes some engagements of
 a pursuer without gravity compensation where every full pull is captured: a pull that is slower
 early keeps more speed for the end; measured on seed 1's sample, docs/robustness.md.)"""
-MODELS = ("envelope", "nominal", "true")
+MODELS = ("nominal", "envelope", "true")
 
 
 class ShieldError(ValueError):
@@ -64,7 +64,7 @@ class ShieldConfig:
     """The backup takes over when its predicted evasion distance falls below R_c + this (m)."""
     check_every: int = 10
     """Agent steps between two predictions (1: every step)."""
-    models: str = field(default="envelope", metadata={"choices": MODELS})
+    models: str = field(default="nominal", metadata={"choices": MODELS})
     """The pursuer models the backups are flown against (MODELS; module docstring)."""
 
     def __post_init__(self):
