@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -202,19 +203,36 @@ def _models_array(agent: Agent, domain: Domain, models: str):
     return jnp.asarray(envelope_models(domain))
 
 
-def fly_block(agent: Agent, shield: ShieldConfig, domain: Domain, samples: int, seed: int, lo: int, hi: int) -> dict:
-    """Engagements lo..hi-1 of the robustness sample (`samples`, `seed`) flown by the shielded agent:
-    robustness.csv's columns and `shield_step` (the step the backup took over, -1: never) and
-    `shield_backup` (its index in BACKUPS)."""
+CHUNK = 256
+"""Engagements flown together (a progress line after each)."""
+
+
+def fly_block(agent: Agent, shield: ShieldConfig, domain: Domain, samples: int, seed: int, lo: int, hi: int,
+              log=None) -> dict:
+    """Engagements lo..hi-1 of the robustness sample (`samples`, `seed`; one of its blocks, drawn as
+    `evade robustness` draws it) flown by the shielded agent, CHUNK at a time: robustness.csv's
+    columns and `shield_step` (the step the backup took over, -1: never) and `shield_backup` (its
+    index in BACKUPS)."""
     env, params = rb.environment(domain, agent.scenario, agent.learner.env.observation)
     batch = rb.sample(env, params, samples, seed, lo, hi)
-    o, switched, which = shielded_flight(agent.learner, env, shield.check_every, params, agent.params, agent.obs_norm,
-                                         _models_array(agent, domain, shield.models), jnp.asarray(shield.margin_m),
-                                         batch.keys, batch.obs, batch.states)
-    o, switched, which = jax.device_get((o, switched, which))
-    cols = {**rb.drawn(params, batch, lo), **{k: np.asarray(v) for k, v in o._asdict().items()}}
-    cols["shield_step"] = np.asarray(switched)
-    cols["shield_backup"] = np.where(np.asarray(switched) >= 0, np.asarray(which), -1)
+    models = _models_array(agent, domain, shield.models)
+    parts, start = [], time.perf_counter()
+    for a in range(0, hi - lo, CHUNK):
+        b = min(a + CHUNK, hi - lo)
+        part = jax.tree_util.tree_map(lambda x: x[a:b], (batch.keys, batch.obs, batch.states))
+        parts.append(jax.device_get(shielded_flight(agent.learner, env, shield.check_every, params, agent.params,
+                                                    agent.obs_norm, models, jnp.asarray(shield.margin_m), *part)))
+        if log:
+            wall = time.perf_counter() - start
+            escapes = sum(int(np.sum(o.escaped)) for o, _, _ in parts)
+            log(f"shield: engagements {lo}-{lo + b - 1} of {samples} flown, {escapes} of them escaped, "
+                f"{b / wall:.1f} engagements/s, ETA {(hi - lo - b) * wall / b:.0f} s (this block)")
+    o = sim.Outcome(*(np.concatenate([np.asarray(getattr(p[0], k)) for p in parts]) for k in sim.Outcome._fields))
+    switched = np.concatenate([np.asarray(p[1]) for p in parts])
+    which = np.concatenate([np.asarray(p[2]) for p in parts])
+    cols = {**rb.drawn(params, batch, lo), **o._asdict()}
+    cols["shield_step"] = switched
+    cols["shield_backup"] = np.where(switched >= 0, which, -1)
     return cols
 
 
@@ -229,11 +247,7 @@ def shield_robustness(agent: Agent, config: ShieldConfig, out_dir: Path | None, 
     domain = domain or Domain()
     if samples < 1:
         raise ShieldError(f"--samples {samples}: need at least one engagement")
-    parts = []
-    for lo, hi in rb.blocks(samples):
-        parts.append(fly_block(agent, config, domain, samples, seed, lo, hi))
-        if log:
-            log(f"shield: engagements {lo}-{hi - 1} of {samples} flown")
+    parts = [fly_block(agent, config, domain, samples, seed, lo, hi, log) for lo, hi in rb.blocks(samples)]
     columns = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     took_over = columns["shield_step"] >= 0
     result = rb.write_columns(columns, out_dir, "robustness", f"Robustness of {agent.path} with the shield "
