@@ -278,7 +278,7 @@ from evade.learners.ppo import PPOConfig  # noqa: E402
 from evade.learners.sac import SACConfig  # noqa: E402
 
 SHARED = ("arch", "total_steps", "num_envs", "rollout_steps", "gamma", "reward_scale", "final_weight", "pe_weight",
-          "pv_weight", "pv_mode", "final_mode", "margin_m", "ramp_m", "escape_bonus", "lr0", "k")
+          "pv_weight", "pv_mode", "final_mode", "margin_m", "ramp_m", "escape_bonus", "observation", "lr0", "k")
 
 
 def test_learner_configs_share_one_base_with_the_schedule():
