@@ -221,8 +221,8 @@ def schedule_robustness(scenario, schedule: Schedule, out_dir: Path | None, samp
         o = jax.device_get(sim.run_batch(sim.broadcast(base, n)._replace(**per_row), initial, stacked))
         parts.append({**columns, **{k: np.asarray(v) for k, v in zip(sim.Outcome._fields, o)}})
     columns = {k: np.concatenate([p[k] for p in parts]) for k in COLUMNS}
-    return write_columns(columns, out_dir, "robustness", title or f"Robustness of an open-loop schedule: {samples} "
-                                                            f"engagements, seed {seed}")
+    return write_columns(columns, out_dir, "robustness", title or f"Robustness of an open-loop schedule: "
+                                                                  f"{samples} engagements, seed {seed}")
 
 
 def _cell(v) -> str:
@@ -355,7 +355,8 @@ def robustness(agent: Agent | str | Path, out_dir: Path | None, samples: int = D
         log(f"flying {samples} engagements (seed {seed}) with {agent.path}")
     (columns,) = _fly(backend, [_units(agent, domain or Domain(), samples, str(agent.path), samples=samples,
                                        seed=seed)], log)
-    return write_columns(columns, out_dir, "robustness", f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
+    return write_columns(columns, out_dir, "robustness",
+                         f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
 
 
 def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tuple[int, int] = GRID_SHAPE,
@@ -371,7 +372,7 @@ def robustness_grid(agent: Agent | str | Path, out_dir: Path | None, shape: tupl
         log(f"flying the {shape[0]}x{shape[1]} range x aspect grid with {agent.path}")
     (columns,) = _fly(backend, [_units(agent, domain, shape[0] * shape[1], str(agent.path), shape=tuple(shape))], log)
     result = write_columns(columns, out_dir, "robustness_grid",
-                    f"Robustness grid of {agent.path}: {shape[0]} ranges x {shape[1]} aspects")
+                           f"Robustness grid of {agent.path}: {shape[0]} ranges x {shape[1]} aspects")
     outcomes, paths = result["outcomes"], result["paths"]
     if out_dir is not None:
         out_dir = Path(out_dir)
@@ -420,7 +421,7 @@ def compare_robustness(out_dir: Path, agents: dict[str, str | Path | Agent], sam
     results, table = {}, []
     for (label, agent), columns in zip(loaded.items(), flown):
         r = write_columns(columns, out_dir / safe_label(label), "robustness",
-                   f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
+                          f"Robustness of {agent.path}: {samples} engagements, seed {seed}")
         nominal = evaluate_params(agent.learner, agent.scenario, agent.params, agent.obs_norm)
         s = r["summary"]
         row = {"label": label, "agent": str(agent.path),
