@@ -9,8 +9,8 @@ full pull-up of the robustness pages: alpha to 16 deg at its rate limit, the hee
 `check_every` steps the shield tries the policy's step, flies each backup from where it leads to its
 end against each pursuer model and keeps, per backup, the smallest evasion distance over the models
 (a crash counts as none) and the smallest residual velocity; the backup kept ready is the fastest of
-those that keep the capture radius plus `margin_m`. When none does, the policy's step is not taken and the backup kept ready at
-the previous check takes over from the current state, held to the end.
+those that keep the capture radius plus `margin_m`. When none does, the policy's step is not taken
+and the backup kept ready at the previous check takes over from the current state, held to the end.
 With `check_every` 1 and the true pursuer this is a guarantee: every flight whose best backup keeps
 the margin at t_0 ends escaped with it (tests/test_shield.py). Checks further apart leave the
 policy's steps between them unverified, and a model that is not the true pursuer errs in its
