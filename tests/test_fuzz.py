@@ -499,7 +499,7 @@ def schedule_json(draw, entries: int | None = None) -> tuple[bytes, set[str] | N
                                                      "top_level"]))
         key = draw(st.sampled_from(SCHEDULE_KEYS))
         col = columns.get(key)
-        if op == "element" and isinstance(col, list):
+        if op == "element" and isinstance(col, list) and col:  # a column an earlier edit emptied has none
             col[draw(st.integers(0, len(col) - 1))] = draw(st.one_of(_element(key), JSON_JUNK))
             needles.add(key)
         elif op == "column":
