@@ -2,8 +2,6 @@
 the float64 reference, a shield that never needs to act is the policy itself, and with the true
 pursuer and a check every step the escape with the margin is a guarantee."""
 
-import math
-
 import evade  # noqa: F401  (x64 before any other jax use)
 
 import jax
@@ -20,6 +18,7 @@ from evade.experiments import robustness as rb
 from evade.experiments import shield as sh
 from evade.learners import checkpoint as ckpt
 from evade.learners.common import LearningRateSchedule as LRSchedule
+from evade.learners.flight import evaluate_params
 from evade.learners.ppo import PPO, PPOConfig
 from evade.learners.registry import Agent
 
@@ -108,7 +107,7 @@ def test_with_the_true_pursuer_and_every_step_checked_the_margin_is_kept(agent):
     assert (cols["shield_backup"][took_over] >= 0).all()
 
 
-def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, tmp_path, capsys):
+def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, scenario, tmp_path, capsys):
     out = tmp_path / "shield"
     # the flight of the test above (its compiled program), and the nominal engagement
     assert main(["shield", "--agent", str(agent.path), "--samples", str(N), "--seed", "3", "--models", "nominal",
@@ -117,7 +116,13 @@ def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, tmp_path, c
 
     report = json.loads(capsys.readouterr().out)
     assert report["shield"] == {"margin_m": 0.0, "check_every": 100_000, "models": "nominal"}
-    assert report["summary"]["engagements"] == N and report["nominal"]["escaped"] in (True, False)
+    assert report["summary"]["engagements"] == N
+    # The nominal engagement: the pull-up escapes it (64.90 m), so this shield leaves it to the policy,
+    # whose flight is `evade evaluate`'s to float64 rounding.
+    assert report["nominal"]["shield_step"] == -1
+    want = evaluate_params(agent.learner, scenario, agent.params, agent.obs_norm)
+    for key in ("evasion_distance_m", "residual_velocity_mps", "steps", "escaped"):
+        assert report["nominal"][key] == pytest.approx(want[key], rel=1e-12), key
     header = (out / "robustness.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["shield_step", "shield_backup"] and (out / "shield.json").is_file()
     for argv, needle in ((["--margin-m", "-1"], "--margin-m = -1.0 must be"),
@@ -125,4 +130,3 @@ def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, tmp_path, c
                          (["--reference", str(tmp_path)], str(tmp_path))):
         assert main(["shield", "--agent", str(agent.path), "--out", str(tmp_path / "x"), *argv]) == 2
         assert needle in capsys.readouterr().err
-    assert math.isfinite(report["nominal"]["evasion_distance_m"])

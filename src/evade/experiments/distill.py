@@ -330,8 +330,7 @@ def relabel(start: Agent, actor, ref_dir: str | Path, times_s: tuple[float, ...]
         per_time.append({"t_s": t_s, "flying": int(rows.size), "found": int(ok.sum()),
                          "own_escapes": int(np.asarray(outcome.escaped)[rows].sum())})
         log(f"distill relabel at {t_s:g} s: {rows.size} flights still flying, an escape from there found for "
-            f"{int(ok.sum())} "
-            f"(the policy's own continuation escapes {int(np.asarray(outcome.escaped)[rows].sum())})")
+            f"{int(ok.sum())} (the policy's own continuation escapes {int(np.asarray(outcome.escaped)[rows].sum())})")
         keep = rows[ok]
         if keep.size == 0:
             continue

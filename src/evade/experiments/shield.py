@@ -45,6 +45,7 @@ from evade.engagement.dynamics import step as engagement_step
 from evade.environment import randomize
 from evade.environment.randomize import Domain
 from evade.experiments import robustness as rb
+from evade.learners import flight
 from evade.learners.registry import Agent
 
 BACKUPS = ((1.0, 0.0), (0.75, 0.0), (1.0, -1.0), (1.0, 1.0))
@@ -145,9 +146,9 @@ def shielded_flight(learner, env, check_every: int, env_params, params, norm, mo
     keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 3)
     backups = jnp.asarray(BACKUPS)
     threshold = env_params.engagement.capture_radius_m + margin_m
-    n = obs.shape[0]
     step = jax.vmap(env.step, in_axes=(0, 0, 0, None, None))
     predict = jax.vmap(lambda s: _predict(env, env_params, models, s))
+    policy = flight.shared_policy(learner, params, norm)
 
     def best_of(state):
         """The backup to keep ready: the fastest of those that keep the margin, else the farthest;
@@ -158,13 +159,10 @@ def shielded_flight(learner, env, check_every: int, env_params, params, norm, mo
         which = jnp.where(safe.any(axis=1), fastest, jnp.argmax(d, axis=1))
         return which.astype(jnp.int32), jnp.max(d, axis=1)
 
-    def hold(done, a, b):
-        return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
-
     def body(carry):
         obs, state, last, switched, which, t = carry
         latched = switched >= 0
-        act = jnp.where(latched[:, None], backups[which], jax.vmap(lambda o: learner.act(params, norm, o))(obs))
+        act = jnp.where(latched[:, None], backups[which], policy(obs))
         step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, t)
         tried = step(step_keys, state, act, env_params, False)
 
@@ -172,19 +170,17 @@ def shielded_flight(learner, env, check_every: int, env_params, params, norm, mo
             best, d = best_of(tried[1])
             fire = (~state.done) & (~latched) & (d < threshold)
             fallback = step(step_keys, state, backups[which], env_params, False)
-            taken = jax.tree_util.tree_map(lambda a, b: hold(fire, a, b), fallback, tried)
+            taken = jax.tree_util.tree_map(lambda a, b: flight.hold(fire, a, b), fallback, tried)
             return taken, jnp.where(fire, t, switched).astype(jnp.int32), jnp.where(fire | latched, which, best)
 
         taken, switched, which = jax.lax.cond(t % check_every == 0, check, lambda tr: (tr, switched, which), tried)
         obs2, state2, _, _, _, info = taken
         done = state.done
-        state2 = jax.tree_util.tree_map(lambda a, b: hold(done, a, b), state, state2)
-        outcome = sim.Outcome(*(hold(done, a, info[k]) for k, a in zip(sim.Outcome._fields, last)))
-        return hold(done, obs, obs2), state2, outcome, switched, which, t + 1
+        state2 = jax.tree_util.tree_map(lambda a, b: flight.hold(done, a, b), state, state2)
+        outcome = sim.Outcome(*(flight.hold(done, a, info[k]) for k, a in zip(sim.Outcome._fields, last)))
+        return flight.hold(done, obs, obs2), state2, outcome, switched, which, t + 1
 
-    one = jax.tree_util.tree_map(lambda x: x[0], state)
-    info = jax.eval_shape(lambda: env.step(jax.random.PRNGKey(0), one, jnp.zeros(2), env_params, False)[5])
-    last = sim.Outcome(*(jnp.zeros((n,) + info[k].shape, info[k].dtype) for k in sim.Outcome._fields))
+    last = flight.no_outcome(env, env_params, state, True)
     which, d0 = best_of(state)  # t_0: if no backup keeps the margin even now, the best one flies from the start
     switched = jnp.where(d0 < threshold, 0, -1).astype(jnp.int32)
     carry = (obs, state, last, switched, which, jnp.zeros((), jnp.int32))
@@ -193,13 +189,13 @@ def shielded_flight(learner, env, check_every: int, env_params, params, norm, mo
     return out[2], out[3], out[4]
 
 
-def _models_array(agent: Agent, domain: Domain, models: str):
+def _models_array(env_params, domain: Domain, models: str):
+    """The (M, 3) rows of (N', b, lag) the backups are predicted against; None: the episode's own."""
     if models == "true":
         return None
     if models == "nominal":
-        cfg = agent.scenario.config.pfv
-        lag = agent.scenario.params.pfv_lag_s
-        return jnp.asarray([[cfg.nav_ratio, cfg.gravity_compensation, 0.0 if lag is None else float(lag)]])
+        d = randomize.nominal_episode(env_params.engagement, env_params.episode)
+        return jnp.stack([d.nav_ratio, jnp.asarray(d.gravity_compensation, jnp.float64), d.pfv_lag_s])[None]
     return jnp.asarray(envelope_models(domain))
 
 
@@ -215,7 +211,7 @@ def fly_block(agent: Agent, shield: ShieldConfig, domain: Domain, samples: int, 
     index in BACKUPS)."""
     env, params = rb.environment(domain, agent.scenario, agent.learner.env.observation)
     batch = rb.sample(env, params, samples, seed, lo, hi)
-    models = _models_array(agent, domain, shield.models)
+    models = _models_array(params, domain, shield.models)
     parts, start = [], time.perf_counter()
     for a in range(0, hi - lo, CHUNK):
         b = min(a + CHUNK, hi - lo)
@@ -289,7 +285,7 @@ def shield(agent_path: str | Path, out_dir: Path, samples: int, seed: int, confi
     nominal = shield_robustness(agent, config, None, 1, 0, Domain.nominal(agent.scenario))["rows"]
     report = {"agent": str(agent_path), "shield": config.to_dict(), "samples": samples, "seed": seed,
               "summary": result["summary"],
-              "nominal": {k: (v[0].item() if hasattr(v[0], "item") else v[0]) for k, v in nominal.items()
+              "nominal": {k: v[0].item() for k, v in nominal.items()
                           if k in sim.Outcome._fields or k.startswith("shield_")}}
     paths = list(result["paths"])
     if reference is not None:

@@ -52,7 +52,7 @@ def single_policy(learner, params, norm) -> Policy:
     return lambda obs: learner.act(params, norm, obs)
 
 
-def _hold(done, old, new):
+def hold(done, old, new):
     """`old` where the engagement had already ended before this step, else `new` (leading axis B, or
     none)."""
     return jnp.where(done.reshape(done.shape + (1,) * (old.ndim - done.ndim)), old, new)
@@ -67,14 +67,14 @@ def _advance(env, env_params, policy: Policy, keys, batched: bool):
     def advance(obs, state, last: Outcome, t):
         obs2, state2, _, _, _, info = step(fold(keys, t), state, policy(obs), env_params, False)
         done = state.done
-        state2 = jax.tree_util.tree_map(lambda a, b: _hold(done, a, b), state, state2)
-        outcome = Outcome(*(_hold(done, a, info[k]) for k, a in zip(Outcome._fields, last)))
-        return _hold(done, obs, obs2), state2, outcome
+        state2 = jax.tree_util.tree_map(lambda a, b: hold(done, a, b), state, state2)
+        outcome = Outcome(*(hold(done, a, info[k]) for k, a in zip(Outcome._fields, last)))
+        return hold(done, obs, obs2), state2, outcome
 
     return advance
 
 
-def _no_outcome(env, env_params, state, batched: bool) -> Outcome:
+def no_outcome(env, env_params, state, batched: bool) -> Outcome:
     """A placeholder outcome (zeros of the step's outcome shapes) before the first step: every
     engagement takes at least one."""
     one = jax.tree_util.tree_map(lambda x: x[0], state) if batched else state
@@ -96,7 +96,7 @@ def fly(env, env_params, policy: Policy, obs, state, keys, max_steps, batched: b
     def live(carry):
         return jnp.any(~carry[1].done) & (carry[3] < max_steps)
 
-    carry = (obs, state, _no_outcome(env, env_params, state, batched), jnp.zeros((), jnp.int32))
+    carry = (obs, state, no_outcome(env, env_params, state, batched), jnp.zeros((), jnp.int32))
     return jax.lax.while_loop(live, body, carry)[2]
 
 
@@ -109,7 +109,7 @@ def record(env, env_params, policy: Policy, obs, state, keys, n_steps: int, batc
         obs, state, last = advance(*carry, t)
         return (obs, state, last), state.engagement
 
-    carry = (obs, state, _no_outcome(env, env_params, state, batched))
+    carry = (obs, state, no_outcome(env, env_params, state, batched))
     (_, _, outcome), states = jax.lax.scan(body, carry, jnp.arange(n_steps, dtype=jnp.int32))
     return outcome, states
 
@@ -127,7 +127,7 @@ def replay(env, env_params, actions, obs, state, keys):
         nxt = _advance(env, env_params, lambda _: act, keys, True)(obs, state, last, t)
         return nxt, (obs, ~state.done)
 
-    carry = (obs, state, _no_outcome(env, env_params, state, True))
+    carry = (obs, state, no_outcome(env, env_params, state, True))
     n = actions.shape[1]
     (_, _, outcome), (seen, live) = jax.lax.scan(body, carry, jnp.arange(n, dtype=jnp.int32))
     return seen, live, outcome
