@@ -175,3 +175,53 @@ def test_distilling_the_pull_up_gives_it_back(study, scenario, tmp_path, capsys)
         assert msg in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
+
+
+def test_studies_of_two_domains_join_with_their_weights(study, scenario, tmp_path, capsys):
+    """A study of another domain (here a one-engagement study of the nominal engagement, whose answer
+    is the full pull-up too) joins the fit with its own engagements and environment: its pairs are its
+    own flight's (the nominal engagement's first observation, the pull's first action), each study's
+    weights sum to its weight times its escapes, and the summary's flight of the fitted policy goes
+    through both domains' engagements; a count of weights that is not one per study is refused."""
+    out, rows = study
+    nominal = tmp_path / "nominal"
+    flown = rb.schedule_robustness(scenario, pull_up(scenario, 2400), None, 1, 0, Domain.nominal(scenario))["rows"]
+    steps = int(np.asarray(flown["steps"])[0])
+    # the pull with the heel held: the nominal engagement's largest evasion distance, 70.69 m (its study,
+    # docs/results/robustness/escapability_nominal_rc35: 70.686 m)
+    assert bool(np.asarray(flown["escaped"])[0]) and abs(float(np.asarray(flown["evasion_distance_m"])[0]) - 70.69) < 0.01
+    columns = {c: np.asarray(flown[c]) for c in rb.DRAWN_COLUMNS}
+    columns.update(escapable=np.array([True]), largest_evasion_distance_m=np.asarray(flown["evasion_distance_m"]),
+                   optimal_residual_velocity_mps=np.asarray(flown["residual_velocity_mps"]),
+                   optimal_evasion_distance_m=np.asarray(flown["evasion_distance_m"]),
+                   optimal_time_s=np.asarray(flown["time_s"]), optimal_steps=np.array([steps]),
+                   schedule=np.array(["schedules/e00000.json"]))
+    write_json(nominal / "schedules" / "e00000.json", pull_up(scenario, steps).to_dict(), indent=None)
+    rb.write_rows(nominal / "escapability.csv", columns, esc.COLUMNS)
+    write_json(nominal / "request.json", {"samples": 1, "seed": 0, "scenario": scenario.config.to_dict(),
+                                          "domain": Domain.nominal(scenario).to_dict()})
+    start = load_agent(START)
+    parts = [ds.expert_data(start, r, lambda s: None) for r in (out, nominal)]
+    joined = ds._joined(parts, (1.0, 20.0))
+    n0 = len(parts[0]["obs"])
+    assert joined["weights"][:n0].sum() == pytest.approx(parts[0]["kept"])
+    assert joined["weights"][n0:].sum() == pytest.approx(20.0)
+    env, params = rb.environment(Domain.nominal(scenario), scenario)
+    np.testing.assert_array_equal(joined["obs"][n0], np.asarray(rb.sample(env, params, 1, 0).obs)[0])
+    np.testing.assert_allclose(joined["actions"][n0], [1.0, 0.0], atol=1e-9)
+    assert [s["weight"] for s in joined["studies"]] == [1.0, 20.0]
+    # the start (Table 6's ES agent) flown through both: the sample's escapes, then the nominal
+    # engagement, which it flies at 30.00 m, 70.06 m/s (docs/results/agents/es_table6_best)
+    o = ds._fly_all(start, start.params["actor"], joined["flights"])
+    assert len(o["escaped"]) == joined["kept"] == parts[0]["kept"] + 1
+    assert o["evasion_distance_m"][-1] == pytest.approx(30.00, abs=0.01)
+    assert o["residual_velocity_mps"][-1] == pytest.approx(70.06, abs=0.01)
+    dest = tmp_path / "d"
+    argv = ["distill", "--agent", str(START), "--reference", str(out), "--reference", str(nominal), "--out", str(dest),
+            "--epochs", "2", "--batch-size", "256", "--json"]
+    assert main(argv + ["--weights", "1,20"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["expert_escapes_kept"] == int(np.asarray(rows["escaped"]).sum()) + 1
+    assert json.loads((dest / "distill.json").read_text())["request"]["weights"] == [1.0, 20.0]
+    assert main(argv[:-1] + ["--out", str(tmp_path / "x"), "--weights", "1,2,3"]) == 2
+    assert "--weights gives 3 weight(s) for 2 --reference studies" in capsys.readouterr().err

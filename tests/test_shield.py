@@ -92,12 +92,15 @@ def test_a_shield_that_checks_once_is_the_policy_or_the_backup_from_t0(agent, sc
             assert np.asarray(shielded[key])[i] == pytest.approx(want[key], rel=1e-12), key
 
 
-def test_with_the_true_pursuer_and_every_step_checked_the_margin_is_kept(agent):
+@pytest.mark.parametrize("release", [False, True])
+def test_with_the_true_pursuer_and_every_step_checked_the_margin_is_kept(agent, release):
     """models "true", check_every 1: the invariant holds at every step, so every flight whose best
     backup keeps R_c + margin at t_0 ends escaped with at least that distance (the backup, once it
-    flies, is the prediction itself); the untrained policy alone is captured in all of them."""
+    flies, is the prediction itself; released, the policy flies again only from a verified state);
+    the untrained policy alone is captured in all of them. Latched, the backup flies every step from
+    its takeover on."""
     margin = 4.0
-    config = sh.ShieldConfig(margin_m=margin, check_every=1, models="true")
+    config = sh.ShieldConfig(margin_m=margin, check_every=1, models="true", release=release)
     cols = sh.fly_block(agent, config, NEAR, N, 5, 0, N)
     plain = rb.fly_block(agent, NEAR, 0, N, samples=N, seed=5)
     took_over = cols["shield_step"] > 0
@@ -105,6 +108,12 @@ def test_with_the_true_pursuer_and_every_step_checked_the_margin_is_kept(agent):
     assert np.asarray(cols["escaped"])[took_over].all()
     assert (np.asarray(cols["evasion_distance_m"])[took_over] >= 30.0 + margin - 1e-6).all()
     assert (cols["shield_backup"][took_over] >= 0).all()
+    flown = cols["shield_backup_steps"][took_over]
+    after = np.asarray(cols["steps"])[took_over] - cols["shield_step"][took_over]
+    if release:
+        assert (flown >= 1).all() and (flown <= after).all() and (flown < after).any()  # the policy flew again
+    else:
+        np.testing.assert_array_equal(flown, after)
 
 
 def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, scenario, tmp_path, capsys):
@@ -115,7 +124,7 @@ def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, scenario, t
     import json
 
     report = json.loads(capsys.readouterr().out)
-    assert report["shield"] == {"margin_m": 0.0, "check_every": 100_000, "models": "nominal"}
+    assert report["shield"] == {"margin_m": 0.0, "check_every": 100_000, "models": "nominal", "release": False}
     assert report["summary"]["engagements"] == N
     # The nominal engagement: the pull-up escapes it (64.90 m), so this shield leaves it to the policy,
     # whose flight is `evade evaluate`'s to float64 rounding.
@@ -124,7 +133,7 @@ def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, scenario, t
     for key in ("evasion_distance_m", "residual_velocity_mps", "steps", "escaped"):
         assert report["nominal"][key] == pytest.approx(want[key], rel=1e-12), key
     header = (out / "robustness.csv").read_text().splitlines()[0].split(",")
-    assert header[-2:] == ["shield_step", "shield_backup"] and (out / "shield.json").is_file()
+    assert header[-3:] == ["shield_step", "shield_backup", "shield_backup_steps"] and (out / "shield.json").is_file()
     for argv, needle in ((["--margin-m", "-1"], "--margin-m = -1.0 must be"),
                          (["--check-every", "0"], "--check-every = 0 must be"),
                          (["--reference", str(tmp_path)], str(tmp_path))):

@@ -548,11 +548,19 @@ def cmd_escapability(args) -> int:
 
     config = _build(EscapabilityConfig, args, seed=0)  # --seed is the sample's; the random starts' stays 0
     scenario = _load_scenario(args.scenario)
+    domain = None
+    if args.nominal:
+        from evade.environment.randomize import Domain
+
+        if args.samples != 1:
+            raise UsageError(f"--nominal studies one engagement, the nominal one: give --samples 1, not {args.samples}")
+        domain = Domain.nominal(scenario)
     warm = [_load_schedule(path, scenario) for path in args.warm_start]
-    _log(f"evade escapability: {args.samples} engagements (seed {args.seed}), {len(warm)} warm start(s) -> {args.out}")
+    what = "the nominal engagement" if args.nominal else f"{args.samples} engagements (seed {args.seed})"
+    _log(f"evade escapability: {what}, {len(warm)} warm start(s) -> {args.out}")
     try:
-        result = escapability(scenario, Path(args.out), args.samples, args.seed, config=config, warm_starts=warm,
-                              log=_log)
+        result = escapability(scenario, Path(args.out), args.samples, args.seed, domain, config=config,
+                              warm_starts=warm, log=_log)
     except EscapabilityError as err:
         raise UsageError(str(err)) from err
     for p in result["paths"]:

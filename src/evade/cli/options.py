@@ -257,6 +257,9 @@ class Escapability(Scenario, Json):
     docs/results/optimum/optimum_schedule.json); repeatable."""
     out: str = field(default="escapability", metadata={"metavar": "DIR", "output": "dir"})
     """Output folder; rerun the same command to resume, or to reuse its result."""
+    nominal: bool = False
+    """Study the scenario's nominal engagement alone (the zero-width domain; with --samples 1): e.g. a
+    study for `evade distill` to weigh beside a sample's."""
 
 
 @dataclass(kw_only=True)

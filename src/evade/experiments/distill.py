@@ -99,6 +99,10 @@ class DistillConfig:
     dagger_margin_m: float = 0.0
     """The relabelling's escapes keep this much more than the capture radius (the optimiser's escape
     test at R_c + margin): the optima from the policy's states otherwise ride R_c."""
+    weights: tuple[float, ...] = ()
+    """The reference studies' weights in the fit, one per --reference in their order (empty: 1 each):
+    each escapable engagement of a study weighs its study's weight in all (e.g. a one-engagement study
+    of the nominal engagement beside a sample of 256)."""
 
     def __post_init__(self):
         for name in ("epochs", "batch_size"):
@@ -120,6 +124,9 @@ class DistillConfig:
         m = self.dagger_margin_m
         if isinstance(m, bool) or not isinstance(m, (int, float)) or not (math.isfinite(m) and m >= 0):
             raise ValueError(f"dagger_margin_m = {m!r} must be a distance >= 0 (m)")
+        if not all(isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w > 0
+                   for w in self.weights):
+            raise ValueError(f"weights = {self.weights!r} must be positive numbers, one per reference study")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -127,6 +134,8 @@ class DistillConfig:
             del d["dagger_rounds"], d["dagger_times_s"]
         if not self.dagger_margin_m:
             del d["dagger_margin_m"]
+        if not self.weights:  # every study weighs 1: the request of the runs before weights
+            del d["weights"]
         return d
 
 
@@ -425,23 +434,28 @@ def _relabelled(path: Path, start: Agent, actor, ref: Path, config: DistillConfi
     return kept
 
 
-def _joined(parts: list[dict]) -> dict:
-    """Several studies' data as one (the same scenario and domain: one environment flies them all)."""
-    first = parts[0]
-    for p in parts[1:]:
-        if p["env"] != first["env"]:
-            raise DistillError("the --reference studies are of different domains: distil one domain at a time")
+def _joined(parts: list[dict], weights: tuple[float, ...]) -> dict:
+    """Several studies' data as one fit's, each study's pairs times its weight; the studies may be of
+    different domains (each keeps its environment and engagements, `flights`, to be flown in)."""
+    given, weights = bool(weights), weights or (1.0,) * len(parts)
     cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
     kept = sum(p["kept"] for p in parts)
-    return {"obs": cat("obs"), "actions": cat("actions"), "weights": cat("weights"), "kept": kept,
+    return {"obs": cat("obs"), "actions": cat("actions"),
+            "weights": np.concatenate([p["weights"] * w for p, w in zip(parts, weights)]), "kept": kept,
             "escapable": sum(p["escapable"] for p in parts), "steps": sum(p["steps"] for p in parts),
-            "expert_velocity_mps": sum(p["expert_velocity_mps"] * p["kept"] for p in parts) / kept,
-            "expert_distance_m": sum(p["expert_distance_m"] * p["kept"] for p in parts) / kept,
+            "expert_velocity_mps": sum(p["expert_velocity_mps"] * p["kept"] for p in parts) / max(kept, 1),
+            "expert_distance_m": sum(p["expert_distance_m"] * p["kept"] for p in parts) / max(kept, 1),
             "largest_speed_difference_mps": max(p["largest_speed_difference_mps"] for p in parts),
-            "env": first["env"], "env_params": first["env_params"],
-            "batch": jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *(p["batch"] for p in parts)),
+            "flights": [(p["env"], p["env_params"], p["batch"]) for p in parts],
             "studies": [{k: p[k] for k in ("samples", "seed", "capture_radius_m", "escapable", "kept")}
-                        for p in parts]}
+                        | ({"weight": w} if given else {}) for p, w in zip(parts, weights)]}
+
+
+def _fly_all(start: Agent, actor, flights) -> dict:
+    """The policy (start with `actor`) through every study's engagements: robustness.fly's columns,
+    the studies' rows one after another."""
+    parts = [rb.fly(with_actor(start, actor), env, env_params, batch) for env, env_params, batch in flights]
+    return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
 
 def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: DistillConfig = DistillConfig(),
@@ -472,8 +486,11 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
         raise DistillError(str(err)) from err
     if start.algo != "ppo":
         raise DistillError(f"{agent_path}: a {start.algo} agent; distillation fits PPO actors")
+    if config.weights and len(config.weights) != len(refs):
+        raise DistillError(f"--weights gives {len(config.weights)} weight(s) for {len(refs)} --reference "
+                           f"stud{'y' if len(refs) == 1 else 'ies'}: one per study")
     t0 = time.time()
-    data = _joined([expert_data(start, r, log) for r in refs])
+    data = _joined([expert_data(start, r, log) for r in refs], config.weights)
     if data["kept"] == 0:
         raise DistillError(f"--reference {', '.join(map(str, refs))}: the environment re-flies none of the escapes")
     out.mkdir(parents=True, exist_ok=True)  # the request is sound: from here on the folder holds it
@@ -481,14 +498,17 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
     actor, record = fit(start.learner, start.params, start.obs_norm, data, config, log)
     for r in record:
         r["round"] = 0
-    train, rounds = data["batch"], []
+    flights, rounds = data["flights"], []
+    engagements = sum(len(batch.keys) for _, _, batch in flights)
     pairs = {k: [data[k]] for k in PAIR_KEYS}
     for k in range(1, config.dagger_rounds + 1):
-        before = rb.fly(with_actor(start, actor), data["env"], data["env_params"], train)
+        before = _fly_all(start, actor, flights)
         new = [_relabelled(out / f"relabel_round{k}_study{i}.npz", start, actor, ref, config, log)
                for i, ref in enumerate(refs)]
-        for key in PAIR_KEYS:
-            pairs[key] += [d[key] for d in new]
+        for w, d in zip(config.weights or (1.0,) * len(refs), new):
+            pairs["obs"].append(d["obs"])
+            pairs["actions"].append(d["actions"])
+            pairs["weights"].append(d["weights"] * w)
         rounds.append({"round": k, "escapes_before": int(np.sum(before["escaped"])),
                        "pairs": int(sum(len(x) for x in pairs["obs"])), "relabelled": sum(int(d["kept"]) for d in new)})
         actor, more = fit(start.learner, {**start.params, "actor": actor}, start.obs_norm,
@@ -498,8 +518,8 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
         save_refined(out, start, actor, {"method": METHOD, "request": request, "rounds": rounds, "done": False})
         log(f"distill DAgger round {k}/{config.dagger_rounds}: {rounds[-1]['relabelled']} continuations relabelled, "
             f"{rounds[-1]['pairs']} pairs in all; the policy escaped {rounds[-1]['escapes_before']} of "
-            f"{len(train.keys)} training engagements before it")
-    o = rb.fly(with_actor(start, actor), data["env"], data["env_params"], train)
+            f"{engagements} training engagements before it")
+    o = _fly_all(start, actor, flights)
     escaped = np.asarray(o["escaped"], bool)
     v = np.asarray(o["residual_velocity_mps"])
     summary = {"method": METHOD, "request": request, "studies": data["studies"], "escapable": data["escapable"],

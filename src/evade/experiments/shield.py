@@ -10,7 +10,10 @@ full pull-up of the robustness pages: alpha to 16 deg at its rate limit, the hee
 end against each pursuer model and keeps, per backup, the smallest evasion distance over the models
 (a crash counts as none) and the smallest residual velocity; the backup kept ready is the fastest of
 those that keep the capture radius plus `margin_m`. When none does, the policy's step is not taken
-and the backup kept ready at the previous check takes over from the current state, held to the end.
+and the backup kept ready at the previous check takes over from the current state, held to the end
+(`release`: held until a check where the policy's step is safe again, then the policy flies on; a
+backup is a rule of the state, so flown on from any point of its own flight it is the same flight,
+and the invariant holds either way).
 With `check_every` 1 and the true pursuer this is a guarantee: every flight whose best backup keeps
 the margin at t_0 ends escaped with it (tests/test_shield.py). Checks further apart leave the
 policy's steps between them unverified, and a model that is not the true pursuer errs in its
@@ -68,6 +71,9 @@ class ShieldConfig:
     """Agent steps between two predictions (1: every step)."""
     models: str = field(default="nominal", metadata={"choices": MODELS})
     """The pursuer models the backups are flown against (MODELS; module docstring)."""
+    release: bool = False
+    """Hand control back to the policy at a check where its step is safe again (False: the backup, once
+    it takes over, flies to the end)."""
 
     def __post_init__(self):
         m = self.margin_m
@@ -133,16 +139,19 @@ def _predict(env, env_params, models, state):
     return d.min(axis=0), v.min(axis=0)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2))
-def shielded_flight(learner, env, check_every: int, env_params, params, norm, models, margin_m, keys, obs, state):
-    """A batch of engagements flown by the shielded policy: (outcome, the step the backup took over or
-    -1, which backup). The observation noise is drawn as `flight.fly_engagements` draws it.
+@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def shielded_flight(learner, env, check_every: int, release: bool, env_params, params, norm, models, margin_m, keys,
+                    obs, state):
+    """A batch of engagements flown by the shielded policy: (outcome, the step the backup first took
+    over or -1, the backup that last did, the steps the backups flew). The observation noise is drawn
+    as `flight.fly_engagements` draws it.
 
     The invariant of a check (module docstring): the backup `which` from the current state escapes
     with the margin. At a check step the policy's step is tried first and the backups are predicted
     from where it leads; if none keeps the margin there, the policy's step is not taken: the backup
-    verified at the previous check takes over from the current state, for good. Between checks the
-    policy's steps are taken unverified (check_every 1: every step verified)."""
+    verified at the previous check takes over from the current state, for good (`release`: until the
+    next check, where the policy's step is tried again). Between checks the policy's steps are taken
+    unverified (check_every 1: every step verified)."""
     keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 3)
     backups = jnp.asarray(BACKUPS)
     threshold = env_params.engagement.capture_radius_m + margin_m
@@ -160,9 +169,12 @@ def shielded_flight(learner, env, check_every: int, env_params, params, norm, mo
         return which.astype(jnp.int32), jnp.max(d, axis=1)
 
     def body(carry):
-        obs, state, last, switched, which, t = carry
-        latched = switched >= 0
-        act = jnp.where(latched[:, None], backups[which], policy(obs))
+        obs, state, last, switched, which, used, backing, flown, t = carry
+        at_check = t % check_every == 0
+        latched = backing & (not release)  # latched: the backup flies to the end, no more checks
+        # Between checks a backup that flew at the last check goes on; at a check, unless latched, the
+        # policy's step is tried.
+        act = jnp.where((backing & ~(at_check & release))[:, None], backups[which], policy(obs))
         step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, t)
         tried = step(step_keys, state, act, env_params, False)
 
@@ -171,22 +183,27 @@ def shielded_flight(learner, env, check_every: int, env_params, params, norm, mo
             fire = (~state.done) & (~latched) & (d < threshold)
             fallback = step(step_keys, state, backups[which], env_params, False)
             taken = jax.tree_util.tree_map(lambda a, b: flight.hold(fire, a, b), fallback, tried)
-            return taken, jnp.where(fire, t, switched).astype(jnp.int32), jnp.where(fire | latched, which, best)
+            now = (fire | latched) if release else (backing | fire)
+            return (taken, jnp.where(fire & (switched < 0), t, switched).astype(jnp.int32),
+                    jnp.where(fire | latched, which, best), jnp.where(fire, which, used), now)
 
-        taken, switched, which = jax.lax.cond(t % check_every == 0, check, lambda tr: (tr, switched, which), tried)
+        taken, switched, which, used, backing = jax.lax.cond(
+            at_check, check, lambda tr: (tr, switched, which, used, backing), tried)
         obs2, state2, _, _, _, info = taken
         done = state.done
+        flown = flown + (backing & ~done).astype(jnp.int32)
         state2 = jax.tree_util.tree_map(lambda a, b: flight.hold(done, a, b), state, state2)
         outcome = sim.Outcome(*(flight.hold(done, a, info[k]) for k, a in zip(sim.Outcome._fields, last)))
-        return flight.hold(done, obs, obs2), state2, outcome, switched, which, t + 1
+        return flight.hold(done, obs, obs2), state2, outcome, switched, which, used, backing, flown, t + 1
 
     last = flight.no_outcome(env, env_params, state, True)
     which, d0 = best_of(state)  # t_0: if no backup keeps the margin even now, the best one flies from the start
     switched = jnp.where(d0 < threshold, 0, -1).astype(jnp.int32)
-    carry = (obs, state, last, switched, which, jnp.zeros((), jnp.int32))
+    carry = (obs, state, last, switched, which, which, switched >= 0, jnp.zeros_like(switched),
+             jnp.zeros((), jnp.int32))
     max_steps = env_params.engagement.max_steps
-    out = jax.lax.while_loop(lambda c: jnp.any(~c[1].done) & (c[5] < max_steps), body, carry)
-    return out[2], out[3], out[4]
+    out = jax.lax.while_loop(lambda c: jnp.any(~c[1].done) & (c[8] < max_steps), body, carry)
+    return out[2], out[3], out[5], out[7]
 
 
 def _models_array(env_params, domain: Domain, models: str):
@@ -207,8 +224,9 @@ def fly_block(agent: Agent, shield: ShieldConfig, domain: Domain, samples: int, 
               log=None) -> dict:
     """Engagements lo..hi-1 of the robustness sample (`samples`, `seed`; one of its blocks, drawn as
     `evade robustness` draws it) flown by the shielded agent, CHUNK at a time: robustness.csv's
-    columns and `shield_step` (the step the backup took over, -1: never) and `shield_backup` (its
-    index in BACKUPS)."""
+    columns and `shield_step` (the step a backup first took over, -1: never), `shield_backup` (the
+    index in BACKUPS of the one that took over last) and `shield_backup_steps` (the steps the backups
+    flew)."""
     env, params = rb.environment(domain, agent.scenario, agent.learner.env.observation)
     batch = rb.sample(env, params, samples, seed, lo, hi)
     models = _models_array(params, domain, shield.models)
@@ -216,23 +234,26 @@ def fly_block(agent: Agent, shield: ShieldConfig, domain: Domain, samples: int, 
     for a in range(0, hi - lo, CHUNK):
         b = min(a + CHUNK, hi - lo)
         part = jax.tree_util.tree_map(lambda x: x[a:b], (batch.keys, batch.obs, batch.states))
-        parts.append(jax.device_get(shielded_flight(agent.learner, env, shield.check_every, params, agent.params,
+        parts.append(jax.device_get(shielded_flight(agent.learner, env, shield.check_every, shield.release,
+                                                    params, agent.params,
                                                     agent.obs_norm, models, jnp.asarray(shield.margin_m), *part)))
         if log:
             wall = time.perf_counter() - start
-            escapes = sum(int(np.sum(o.escaped)) for o, _, _ in parts)
+            escapes = sum(int(np.sum(p[0].escaped)) for p in parts)
             log(f"shield: engagements {lo}-{lo + b - 1} of {samples} flown, {escapes} of them escaped, "
                 f"{b / wall:.1f} engagements/s, ETA {(hi - lo - b) * wall / b:.0f} s (this block)")
     o = sim.Outcome(*(np.concatenate([np.asarray(getattr(p[0], k)) for p in parts]) for k in sim.Outcome._fields))
     switched = np.concatenate([np.asarray(p[1]) for p in parts])
     which = np.concatenate([np.asarray(p[2]) for p in parts])
+    flown = np.concatenate([np.asarray(p[3]) for p in parts])
     cols = {**rb.drawn(params, batch, lo), **o._asdict()}
     cols["shield_step"] = switched
     cols["shield_backup"] = np.where(switched >= 0, which, -1)
+    cols["shield_backup_steps"] = flown
     return cols
 
 
-SHIELD_COLUMNS = rb.COLUMNS + ("shield_step", "shield_backup")
+SHIELD_COLUMNS = rb.COLUMNS + ("shield_step", "shield_backup", "shield_backup_steps")
 
 
 def shield_robustness(agent: Agent, config: ShieldConfig, out_dir: Path | None, samples: int, seed: int,
