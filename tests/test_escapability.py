@@ -180,6 +180,14 @@ def test_cli_escapability(tmp_path, capsys):
     assert "warm start" in capsys.readouterr().err
     assert main(["escapability", "--block-engagements", "0", "--out", str(tmp_path / "e")]) == 2
     assert "--block-engagements" in capsys.readouterr().err
+    # --nominal: the nominal engagement alone (the scenario's 2 km, N' 5, b 1, no lag, no noise)
+    assert main(["escapability", "--nominal", "--out", str(tmp_path / "f")]) == 2
+    assert "--nominal studies one engagement" in capsys.readouterr().err and not (tmp_path / "f").exists()
+    assert main(args[:1] + ["--nominal", "--samples", "1"] + args[5:] + ["--out", str(tmp_path / "n")]) == 0
+    assert json.loads(capsys.readouterr().out)["engagements"] == 1
+    domain = json.loads((tmp_path / "n" / "request.json").read_text())["domain"]
+    assert domain["range_m"] == [2000.0, 2000.0] and domain["nav_ratio"] == [5.0, 5.0]
+    assert domain["gravity_compensation"] == [1.0, 1.0] and domain["pfv_lag_s"] == domain["obs_noise_std"] == [0, 0]
 
 
 def test_a_policy_against_the_reference(study, scenario):
@@ -307,18 +315,27 @@ def test_the_side_by_side_of_reproduce(study, scenario, tmp_path):
     folder are reused, each entry is flown on the study's engagements and set beside it, and
     side_by_side.csv carries each entry's numbers. The study's first start is the full pull-up, so
     the open-loop pull escapes no engagement the study calls not escapable and is nowhere faster than
-    the study's optimum."""
+    the study's optimum. A law's own flight (here the ES agent under the shield, as reproduce's
+    robust law) is an entry like the others, its shield's columns in its robustness.csv."""
+    from evade.experiments.shield import SHIELD_COLUMNS, ShieldConfig, shield_robustness
+    from evade.learners.registry import load_agent
+
     out, r = study
     shutil.copytree(out, tmp_path / "escapability")
     e = scenario.config.efv
     pull = Schedule((0.0,), (e.alpha_limit_deg,), (scenario.config.initial.efv_heel_deg,))
-    got = esc.reference_stage(scenario, tmp_path, {"ES": AGENT}, {"full pull-up": pull}, SAMPLES, 1, config=TINY)
+    shielded = load_agent(AGENT)
+    law = lambda d, n, seed: shield_robustness(shielded, ShieldConfig(), d, n, seed)  # noqa: E731
+    got = esc.reference_stage(scenario, tmp_path, {"ES": AGENT, "ES shielded": law}, {"full pull-up": pull}, SAMPLES,
+                              1, config=TINY)
     assert got["study"] == r["summary"]
     pulled = got["entries"]["full pull-up"]["reference"]
     assert pulled["escapes_the_reference_missed"] == 0 and pulled["faster_than_the_reference"] == 0
     assert pulled["escapable_escaped"] == pulled["policy_escapes"]
     rows = {x["entry"]: x for x in _csv(tmp_path / "side_by_side.csv")}
-    assert list(rows) == ["full pull-up", "ES"]
+    assert list(rows) == ["full pull-up", "ES", "ES shielded"]
+    header = (tmp_path / rb.safe_label("ES shielded") / "robustness.csv").read_text().splitlines()[0]
+    assert header.split(",") == list(SHIELD_COLUMNS)
     for label, entry in got["entries"].items():
         flown = _csv(tmp_path / rb.safe_label(label) / "robustness.csv")
         cols = {c: np.array([float(x[c]) for x in flown]) for c in rb.DRAWN_COLUMNS + ("residual_velocity_mps",)}

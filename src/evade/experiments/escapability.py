@@ -506,12 +506,16 @@ def side_by_side(out_dir: Path, entries: dict[str, dict], title: str) -> Path:
 
 
 def set_beside(scenario: Scenario, out_dir: Path, label: str, what, samples: int, seed: int, ref_dir: Path) -> dict:
-    """One entry of a side by side: an open-loop Schedule (`rb.schedule_robustness`) or an agent (an
-    Agent or a path, `rb.robustness`) flown on the study's engagements into out_dir, with its
-    robustness_reference files and heatmap. Returns {"summary", "reference", "paths"}."""
+    """One entry of a side by side: an open-loop Schedule (`rb.schedule_robustness`), an agent (an
+    Agent or a path, `rb.robustness`) or a law's own flight (a callable (out_dir, samples, seed) ->
+    `rb.robustness`'s result, e.g. an agent under `evade shield`) flown on the study's engagements
+    into out_dir, with its robustness_reference files and heatmap. Returns {"summary", "reference",
+    "paths"}."""
     if isinstance(what, Schedule):
         r = rb.schedule_robustness(scenario, what, out_dir, samples, seed,
                                    title=f"{label}: {samples} engagements, seed {seed}")
+    elif callable(what):
+        r = what(out_dir, samples, seed)
     else:
         r = rb.robustness(what, out_dir, samples, seed)
     against = against_reference(r["rows"], ref_dir)
@@ -524,7 +528,7 @@ def reference_stage(scenario: Scenario, out_dir: Path, agents: dict, schedules: 
                     warm_starts: list[Schedule] | None = None, log: Callable[[str], None] | None = None) -> dict:
     """The study of `samples` engagements (seed `seed`) into out_dir/escapability (`warm_starts`: e.g.
     the best classical manoeuvre, so that the optimum is at least its flight where that escapes),
-    then every agent (label -> Agent or path, `rb.robustness`) and open-loop schedule
+    then every agent (label -> Agent, path or a law's flight, `set_beside`) and open-loop schedule
     (label -> Schedule, `rb.schedule_robustness`) on the same engagements, each into
     out_dir/<label>/ with its robustness_reference files and heatmap, and side_by_side.{csv,md}.
     Returns {"study": the study's summary, "entries": {label: {"summary", "reference"}}, "paths"}."""

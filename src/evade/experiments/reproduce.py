@@ -500,9 +500,10 @@ def _stage_robustness(scenario: Scenario, out: Path, b: Budgets, log, backend=No
         from evade.experiments.escapability import reference_stage
 
         schedules, warm = _open_loop_entries(scenario, out)
+        law = _robust_law(scenario, rdir / "law", run, r.reference_samples, warm, log)
         log(f"      side by side against the per-engagement optimum: {r.reference_samples} engagements")
-        ref = reference_stage(scenario, rdir / "reference", agents, schedules, r.reference_samples,
-                              warm_starts=warm, log=log)
+        ref = reference_stage(scenario, rdir / "reference", {**agents, ROBUST_LAW: law}, schedules,
+                              r.reference_samples, warm_starts=warm, log=log)
         head["reference"] = {label: {k: e["reference"][k] for k in ("escapable_escape_rate",
                                                                      "residual_velocity_vs_optimum")}
                              for label, e in ref["entries"].items()}
@@ -510,6 +511,31 @@ def _stage_robustness(scenario: Scenario, out: Path, b: Budgets, log, backend=No
         sections.append(("Beyond the paper: side by side against the per-engagement optimum "
                          "(evade escapability)", ["robustness/reference/side_by_side.md"] + maps))
     return {"headline": head, "sections": sections}
+
+
+ROBUST_LAW = "robust law (distilled, shielded)"
+LAW_TRAINING_SEED = 11
+"""The robust law's training sample (never the side by side's held-out seed 1)."""
+
+
+def _robust_law(scenario: Scenario, law_dir: Path, start: Path, samples: int, warm: list, log):
+    """The robust agent of the side by side (docs/robustness.md, "A shield"): an escapability study of
+    `samples` training engagements (seed LAW_TRAINING_SEED; `warm`: its warm starts), its optima
+    distilled into the randomised agent's actor (`evade distill --epochs 100`), flown under `evade
+    shield` at its defaults. Each step resumes or reuses its folder. Returns the law's flight for
+    `set_beside`."""
+    from evade.experiments.distill import DistillConfig, distill
+    from evade.experiments.escapability import escapability
+    from evade.experiments.shield import ShieldConfig, shield_robustness
+    from evade.learners.registry import load_agent
+
+    study, distilled = law_dir / "training_study", law_dir / "distilled"
+    log(f"      the robust law: the optima of {samples} training engagements (seed {LAW_TRAINING_SEED}) -> {study}")
+    escapability(scenario, study, samples, LAW_TRAINING_SEED, warm_starts=warm, log=log)
+    log(f"      the robust law: distilled into {start}'s actor -> {distilled}")
+    distill(distilled, start, [study], DistillConfig(epochs=100), log=log)
+    agent, config = load_agent(distilled), ShieldConfig()
+    return lambda out_dir, n, seed: shield_robustness(agent, config, out_dir, n, seed)
 
 
 def _open_loop_entries(scenario: Scenario, out: Path) -> tuple[dict, list]:
