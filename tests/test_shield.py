@@ -139,3 +139,18 @@ def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, scenario, t
                          (["--reference", str(tmp_path)], str(tmp_path))):
         assert main(["shield", "--agent", str(agent.path), "--out", str(tmp_path / "x"), *argv]) == 2
         assert needle in capsys.readouterr().err
+
+
+def test_the_shipped_law_flies_the_nominal_engagement_at_its_stated_speed(scenario):
+    """docs/results/agents/robust_best under the shield at its defaults through the nominal engagement:
+    34.91 m at 66.64 m/s, the backup from 12.0 s (docs/robustness.md), above the issue's 65 m/s and
+    under the 67.32 m/s of the optimum that keeps 35 m (docs/results/optimum/optimum_schedule_rc35.json)."""
+    from pathlib import Path
+
+    from evade.learners.registry import load_agent
+
+    agent = load_agent(Path(__file__).resolve().parents[1] / "docs" / "results" / "agents" / "robust_best")
+    rows = sh.shield_robustness(agent, sh.ShieldConfig(), None, 1, 0, Domain.nominal(scenario))["rows"]
+    assert bool(rows["escaped"][0]) and int(rows["shield_step"][0]) == 1200
+    assert float(rows["evasion_distance_m"][0]) == pytest.approx(34.91, abs=0.005)
+    assert float(rows["residual_velocity_mps"][0]) == pytest.approx(66.64, abs=0.005)

@@ -4,7 +4,8 @@ Stages, in order: the scenario calibration (Table 4 analogue), the reference eng
 and the full pull-up, Fig. 4 analogue), the PPO sweep (Table 5, Fig. 9), the comparison learners SAC
 and DDPG (Fig. 9), the ES refinement (Tables 6 and 7, Figs. 10 and 11), beyond the paper the optimal
 open-loop escape with the classical manoeuvres and every agent's gap to it, and robustness on held-out engagements (a randomised agent
-against the paper-style ones, heatmaps), then the report (REPORT.md, report.html).
+against the paper-style ones, heatmaps, and, with robustness.reference_samples, the side by side against the per-engagement optimum
+with a robust law: a training sample's optima distilled and flown under the shield), then the report (REPORT.md, report.html).
 
 Each stage records that it finished in `stages/<stage>.json` (written last, atomically); a rerun
 skips finished stages and `--force STAGE` reruns one. The learning stages resume from their own
