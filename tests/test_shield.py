@@ -124,7 +124,7 @@ def test_cli_shield_writes_its_study_and_refuses_bad_settings(agent, scenario, t
     import json
 
     report = json.loads(capsys.readouterr().out)
-    assert report["shield"] == {"margin_m": 0.0, "check_every": 100_000, "models": "nominal", "release": False}
+    assert report["shield"] == {"margin_m": 0.0, "check_every": 100_000, "models": "nominal", "release": True}
     assert report["summary"]["engagements"] == N
     # The nominal engagement: the pull-up escapes it (64.90 m), so this shield leaves it to the policy,
     # whose flight is `evade evaluate`'s to float64 rounding.

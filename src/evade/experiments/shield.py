@@ -71,9 +71,10 @@ class ShieldConfig:
     """Agent steps between two predictions (1: every step)."""
     models: str = field(default="nominal", metadata={"choices": MODELS})
     """The pursuer models the backups are flown against (MODELS; module docstring)."""
-    release: bool = False
-    """Hand control back to the policy at a check where its step is safe again (False: the backup, once
-    it takes over, flies to the end)."""
+    release: bool = True
+    """Hand control back to the policy at a check where its step is safe again (False, `--no-release`:
+    the backup, once it takes over, flies to the end). Chosen on the training seed 11: the same escapes
+    at 0.900 of the optimum against 0.867 (docs/robustness.md)."""
 
     def __post_init__(self):
         m = self.margin_m
