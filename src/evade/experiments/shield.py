@@ -2,18 +2,18 @@
 "A shield: the learned policy until the pull-up must take over").
 
 The Simplex pattern of flight control: a fast but unverified controller (the agent's deterministic
-policy) flies while a verified backup can still recover, and the backup takes over, for good, when it
-could soon no longer. Here the backup is a pull-up held from the current state, the EFV's commands
+policy) flies while a verified backup can still recover, and the backup takes over when it could soon
+no longer. Here the backup is a pull-up held from the current state, the EFV's commands
 moving at a fixed rate in one of the directions of `BACKUPS` (the first, from t_0, is the open-loop
 full pull-up of the robustness pages: alpha to 16 deg at its rate limit, the heel held). Every
 `check_every` steps the shield tries the policy's step, flies each backup from where it leads to its
 end against each pursuer model and keeps, per backup, the smallest evasion distance over the models
 (a crash counts as none) and the smallest residual velocity; the backup kept ready is the fastest of
 those that keep the capture radius plus `margin_m`. When none does, the policy's step is not taken
-and the backup kept ready at the previous check takes over from the current state, held to the end
-(`release`: held until a check where the policy's step is safe again, then the policy flies on; a
+and the backup kept ready at the previous check takes over from the current state, until a check
+where the policy's step is safe again (`release`, the default), or to the end (`release` False): a
 backup is a rule of the state, so flown on from any point of its own flight it is the same flight,
-and the invariant holds either way).
+and the invariant holds either way.
 With `check_every` 1 and the true pursuer this is a guarantee: every flight whose best backup keeps
 the margin at t_0 ends escaped with it (tests/test_shield.py). Checks further apart leave the
 policy's steps between them unverified, and a model that is not the true pursuer errs in its
@@ -150,8 +150,8 @@ def shielded_flight(learner, env, check_every: int, release: bool, env_params, p
     The invariant of a check (module docstring): the backup `which` from the current state escapes
     with the margin. At a check step the policy's step is tried first and the backups are predicted
     from where it leads; if none keeps the margin there, the policy's step is not taken: the backup
-    verified at the previous check takes over from the current state, for good (`release`: until the
-    next check, where the policy's step is tried again). Between checks the policy's steps are taken
+    verified at the previous check takes over from the current state, until the next check, where the
+    policy's step is tried again (`release` False: for good). Between checks the policy's steps are taken
     unverified (check_every 1: every step verified)."""
     keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 3)
     backups = jnp.asarray(BACKUPS)
