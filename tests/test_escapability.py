@@ -162,7 +162,7 @@ def test_blocks_are_reused_and_another_request_is_refused(study, scenario):
         esc.EscapabilityConfig(block_engagements=0)
 
 
-def test_cli_escapability(tmp_path, capsys):
+def test_cli_escapability(tmp_path, capsys, monkeypatch):
     """`evade escapability --json`: the issue's four keys, the summary's values; bad input is exit 2
     with the problem named."""
     args = ["escapability", "--samples", "2", "--seed", "1", "--starts", "2", "--iterations", "2,1",
@@ -183,11 +183,18 @@ def test_cli_escapability(tmp_path, capsys):
     # --nominal: the nominal engagement alone (the scenario's 2 km, N' 5, b 1, no lag, no noise)
     assert main(["escapability", "--nominal", "--out", str(tmp_path / "f")]) == 2
     assert "--nominal studies one engagement" in capsys.readouterr().err and not (tmp_path / "f").exists()
-    assert main(args[:1] + ["--nominal", "--samples", "1"] + args[5:] + ["--out", str(tmp_path / "n")]) == 0
+    seen = {}
+
+    def study_of(scenario, out, samples, seed, domain=None, **kw):  # the study itself is tested above
+        seen.update(samples=samples, domain=domain, nominal=Domain.nominal(scenario))
+        return {"paths": [], "summary": {"engagements": samples, "escapable": 1, "escapable_rate": 1.0,
+                                         "optimal_residual_velocity_mean_mps": 67.0}}
+
+    monkeypatch.setattr(esc, "escapability", study_of)
+    assert main(["escapability", "--nominal", "--samples", "1", "--out", str(tmp_path / "n"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["engagements"] == 1
-    domain = json.loads((tmp_path / "n" / "request.json").read_text())["domain"]
-    assert domain["range_m"] == [2000.0, 2000.0] and domain["nav_ratio"] == [5.0, 5.0]
-    assert domain["gravity_compensation"] == [1.0, 1.0] and domain["pfv_lag_s"] == domain["obs_noise_std"] == [0, 0]
+    assert seen["samples"] == 1 and seen["domain"] == seen["nominal"]
+    assert seen["domain"].range_m == (2000.0, 2000.0) and seen["domain"].gravity_compensation == (1.0, 1.0)
 
 
 def test_a_policy_against_the_reference(study, scenario):
@@ -315,27 +322,24 @@ def test_the_side_by_side_of_reproduce(study, scenario, tmp_path):
     folder are reused, each entry is flown on the study's engagements and set beside it, and
     side_by_side.csv carries each entry's numbers. The study's first start is the full pull-up, so
     the open-loop pull escapes no engagement the study calls not escapable and is nowhere faster than
-    the study's optimum. A law's own flight (here the ES agent under the shield, as reproduce's
-    robust law) is an entry like the others, its shield's columns in its robustness.csv."""
-    from evade.experiments.shield import SHIELD_COLUMNS, ShieldConfig, shield_robustness
-    from evade.learners.registry import load_agent
-
+    the study's optimum. A law's own flight (a callable, as reproduce's robust law, the agent under
+    `evade shield`) is an entry like the others: here the ES agent's own flight, set beside the study
+    to the same numbers as the agent's entry."""
     out, r = study
     shutil.copytree(out, tmp_path / "escapability")
     e = scenario.config.efv
     pull = Schedule((0.0,), (e.alpha_limit_deg,), (scenario.config.initial.efv_heel_deg,))
-    shielded = load_agent(AGENT)
-    law = lambda d, n, seed: shield_robustness(shielded, ShieldConfig(), d, n, seed)  # noqa: E731
-    got = esc.reference_stage(scenario, tmp_path, {"ES": AGENT, "ES shielded": law}, {"full pull-up": pull}, SAMPLES,
+    law = lambda d, n, seed: rb.robustness(AGENT, d, n, seed)  # noqa: E731
+    got = esc.reference_stage(scenario, tmp_path, {"ES": AGENT, "ES as a law": law}, {"full pull-up": pull}, SAMPLES,
                               1, config=TINY)
     assert got["study"] == r["summary"]
     pulled = got["entries"]["full pull-up"]["reference"]
     assert pulled["escapes_the_reference_missed"] == 0 and pulled["faster_than_the_reference"] == 0
     assert pulled["escapable_escaped"] == pulled["policy_escapes"]
     rows = {x["entry"]: x for x in _csv(tmp_path / "side_by_side.csv")}
-    assert list(rows) == ["full pull-up", "ES", "ES shielded"]
-    header = (tmp_path / rb.safe_label("ES shielded") / "robustness.csv").read_text().splitlines()[0]
-    assert header.split(",") == list(SHIELD_COLUMNS)
+    assert list(rows) == ["full pull-up", "ES", "ES as a law"]
+    assert {k: v for k, v in rows["ES as a law"].items() if k != "entry"} == \
+        {k: v for k, v in rows["ES"].items() if k != "entry"}
     for label, entry in got["entries"].items():
         flown = _csv(tmp_path / rb.safe_label(label) / "robustness.csv")
         cols = {c: np.array([float(x[c]) for x in flown]) for c in rb.DRAWN_COLUMNS + ("residual_velocity_mps",)}

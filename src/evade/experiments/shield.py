@@ -235,9 +235,9 @@ def fly_block(agent: Agent, shield: ShieldConfig, domain: Domain, samples: int, 
     for a in range(0, hi - lo, CHUNK):
         b = min(a + CHUNK, hi - lo)
         part = jax.tree_util.tree_map(lambda x: x[a:b], (batch.keys, batch.obs, batch.states))
-        parts.append(jax.device_get(shielded_flight(agent.learner, env, shield.check_every, shield.release,
-                                                    params, agent.params,
-                                                    agent.obs_norm, models, jnp.asarray(shield.margin_m), *part)))
+        parts.append(jax.device_get(shielded_flight(agent.learner, env, shield.check_every, shield.release, params,
+                                                    agent.params, agent.obs_norm, models,
+                                                    jnp.asarray(shield.margin_m), *part)))
         if log:
             wall = time.perf_counter() - start
             escapes = sum(int(np.sum(p[0].escaped)) for p in parts)
