@@ -140,9 +140,9 @@ def _predict(env, env_params, models, state):
     return d.min(axis=0), v.min(axis=0)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def shielded_flight(learner, env, check_every: int, release: bool, env_params, params, norm, models, margin_m, keys,
-                    obs, state):
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def shielded_flight(learner, env, check_every: int, env_params, params, norm, models, margin_m, release, keys, obs,
+                    state):
     """A batch of engagements flown by the shielded policy: (outcome, the step the backup first took
     over or -1, the backup that last did, the steps the backups flew). The observation noise is drawn
     as `flight.fly_engagements` draws it.
@@ -172,7 +172,7 @@ def shielded_flight(learner, env, check_every: int, release: bool, env_params, p
     def body(carry):
         obs, state, last, switched, which, used, backing, flown, t = carry
         at_check = t % check_every == 0
-        latched = backing & (not release)  # latched: the backup flies to the end, no more checks
+        latched = backing & ~release  # latched: the backup flies to the end, no more checks
         # Between checks a backup that flew at the last check goes on; at a check, unless latched, the
         # policy's step is tried.
         act = jnp.where((backing & ~(at_check & release))[:, None], backups[which], policy(obs))
@@ -184,7 +184,7 @@ def shielded_flight(learner, env, check_every: int, release: bool, env_params, p
             fire = (~state.done) & (~latched) & (d < threshold)
             fallback = step(step_keys, state, backups[which], env_params, False)
             taken = jax.tree_util.tree_map(lambda a, b: flight.hold(fire, a, b), fallback, tried)
-            now = (fire | latched) if release else (backing | fire)
+            now = jnp.where(release, fire | latched, backing | fire)
             return (taken, jnp.where(fire & (switched < 0), t, switched).astype(jnp.int32),
                     jnp.where(fire | latched, which, best), jnp.where(fire, which, used), now)
 
@@ -235,9 +235,9 @@ def fly_block(agent: Agent, shield: ShieldConfig, domain: Domain, samples: int, 
     for a in range(0, hi - lo, CHUNK):
         b = min(a + CHUNK, hi - lo)
         part = jax.tree_util.tree_map(lambda x: x[a:b], (batch.keys, batch.obs, batch.states))
-        parts.append(jax.device_get(shielded_flight(agent.learner, env, shield.check_every, shield.release, params,
-                                                    agent.params, agent.obs_norm, models,
-                                                    jnp.asarray(shield.margin_m), *part)))
+        parts.append(jax.device_get(shielded_flight(agent.learner, env, shield.check_every, params, agent.params,
+                                                    agent.obs_norm, models, jnp.asarray(shield.margin_m),
+                                                    jnp.asarray(shield.release), *part)))
         if log:
             wall = time.perf_counter() - start
             escapes = sum(int(np.sum(p[0].escaped)) for p in parts)
