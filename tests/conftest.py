@@ -21,9 +21,9 @@ SMOKE = ["reproduce", "--preset", "smoke"]
 """The command line of the shared smoke run (without --out)."""
 
 SLOWEST_FIRST = ("test_reproduce.py", "test_optimum.py", "test_escapability.py", "test_distributed.py",
-                 "test_sweep.py", "test_learners.py", "test_offpolicy.py", "test_es.py", "test_robustness.py",
-                 "test_environment.py", "test_metrics.py", "test_objective.py", "test_gym.py", "test_fuzz.py",
-                 "test_robust_es.py", "test_retreat.py", "test_hardening.py")
+                 "test_sweep.py", "test_learners.py", "test_shield.py", "test_offpolicy.py", "test_es.py",
+                 "test_robustness.py", "test_environment.py", "test_metrics.py", "test_objective.py", "test_gym.py",
+                 "test_robust_es.py", "test_distill.py", "test_fuzz.py", "test_retreat.py", "test_hardening.py")
 """Test files by measured wall time, longest first (docs/testing.md), except that test_optimum.py comes
 second: its optimiser has the smoke preset's shapes and, started beside the smoke run, compiles the
 gradient before the smoke run's optimum stage needs it. scripts/test.sh hands whole files to two
