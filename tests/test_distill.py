@@ -202,7 +202,7 @@ def test_studies_of_two_domains_join_with_their_weights(study, scenario, tmp_pat
                                           "domain": Domain.nominal(scenario).to_dict()})
     start = load_agent(START)
     parts = [ds.expert_data(start, r, lambda s: None) for r in (out, nominal)]
-    joined = ds._joined(parts, (1.0, 20.0))
+    joined = ds._joined(parts, (1.0, 20.0), True)
     n0 = len(parts[0]["obs"])
     assert joined["weights"][:n0].sum() == pytest.approx(parts[0]["kept"])
     assert joined["weights"][n0:].sum() == pytest.approx(20.0)

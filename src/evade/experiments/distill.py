@@ -434,10 +434,10 @@ def _relabelled(path: Path, start: Agent, actor, ref: Path, config: DistillConfi
     return kept
 
 
-def _joined(parts: list[dict], weights: tuple[float, ...]) -> dict:
-    """Several studies' data as one fit's, each study's pairs times its weight; the studies may be of
-    different domains (each keeps its environment and engagements, `flights`, to be flown in)."""
-    given, weights = bool(weights), weights or (1.0,) * len(parts)
+def _joined(parts: list[dict], weights: tuple[float, ...], given: bool) -> dict:
+    """Several studies' data as one fit's, each study's pairs times its weight (`given`: the weights
+    were asked for, and the summary names them); the studies may be of different domains (each keeps
+    its environment and engagements, `flights`, to be flown in)."""
     cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
     kept = sum(p["kept"] for p in parts)
     return {"obs": cat("obs"), "actions": cat("actions"),
@@ -489,8 +489,9 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
     if config.weights and len(config.weights) != len(refs):
         raise DistillError(f"--weights gives {len(config.weights)} weight(s) for {len(refs)} --reference "
                            f"stud{'y' if len(refs) == 1 else 'ies'}: one per study")
+    weights = config.weights or (1.0,) * len(refs)
     t0 = time.time()
-    data = _joined([expert_data(start, r, log) for r in refs], config.weights)
+    data = _joined([expert_data(start, r, log) for r in refs], weights, bool(config.weights))
     if data["kept"] == 0:
         raise DistillError(f"--reference {', '.join(map(str, refs))}: the environment re-flies none of the escapes")
     out.mkdir(parents=True, exist_ok=True)  # the request is sound: from here on the folder holds it
@@ -505,7 +506,7 @@ def distill(out: Path, agent_path: str | Path, refs: list[str | Path], config: D
         before = _fly_all(start, actor, flights)
         new = [_relabelled(out / f"relabel_round{k}_study{i}.npz", start, actor, ref, config, log)
                for i, ref in enumerate(refs)]
-        for w, d in zip(config.weights or (1.0,) * len(refs), new):
+        for w, d in zip(weights, new):
             pairs["obs"].append(d["obs"])
             pairs["actions"].append(d["actions"])
             pairs["weights"].append(d["weights"] * w)
