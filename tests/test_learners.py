@@ -147,6 +147,66 @@ def test_config_errors_name_the_field():
         parse_arch("256x3")
 
 
+def test_beta_policy_against_scipy(scenario):
+    """distribution "beta": the actor's mean action tanh(MLP) and concentrations ((1 + m) kappa / 2,
+    (1 - m) kappa / 2) from hand-set weights; the action's log-density and entropy on [-1, 1] against
+    scipy.stats.beta (the log 2 of a = 2 x - 1 included); samples inside the range with the mean the
+    actor gives; and a rollout whose stored log-probabilities are the policy's of the stored actions."""
+    import scipy.stats as st
+
+    from evade.learners.networks import BETA_MIN, BetaActor, beta_concentrations, beta_entropy, beta_log_prob, beta_sample
+
+    rng = np.random.default_rng(1)
+    w0, b0 = rng.normal(size=(8, 4)).astype(np.float32), rng.normal(size=4).astype(np.float32)
+    w1, b1 = (0.5 * rng.normal(size=(4, 2))).astype(np.float32), (0.5 * rng.normal(size=2)).astype(np.float32)
+    log_conc = np.array([0.3, -0.4], np.float32)
+    actor = BetaActor((4,))
+    params = {"params": {"MLP_0": {"Dense_0": {"kernel": w0, "bias": b0}, "Dense_1": {"kernel": w1, "bias": b1}},
+                         "log_concentration": log_conc}}
+    obs = rng.normal(size=(5, 8)).astype(np.float32)
+    mean, log_c = actor.apply(params, jnp.asarray(obs))
+    conc = beta_concentrations(mean, log_c)
+    m = np.tanh(_mlp_np([(w0, b0), (w1, b1)], obs.astype(np.float64)))
+    kappa = np.exp(log_conc.astype(np.float64))
+    np.testing.assert_allclose(np.asarray(mean), m, rtol=0, atol=1e-6)
+    # each concentration at least BETA_MIN (one of a mean at the limit would be 0): here 1 of 20
+    want_conc = np.maximum(np.stack([(1 + m) * kappa / 2, (1 - m) * kappa / 2], axis=-2), BETA_MIN)
+    assert np.count_nonzero(want_conc == BETA_MIN) == 1
+    np.testing.assert_allclose(np.asarray(conc), want_conc, rtol=1e-5)
+
+    c = np.array([[2.0, 0.7], [3.0, 1.3]])  # alpha row, beta row: a bell and a J-shape
+    a = np.array([0.3, -0.9])
+    want = sum(st.beta(c[0, i], c[1, i]).logpdf((a[i] + 1) / 2) - np.log(2.0) for i in range(2))
+    assert float(beta_log_prob(jnp.asarray(c), jnp.asarray(a))) == pytest.approx(want, rel=1e-12)
+    want_h = sum(st.beta(c[0, i], c[1, i]).entropy() + np.log(2.0) for i in range(2))
+    assert float(beta_entropy(jnp.asarray(c))) == pytest.approx(want_h, rel=1e-12)
+    x = np.asarray(beta_sample(jax.random.PRNGKey(0), jnp.broadcast_to(jnp.asarray(c, jnp.float32), (40000, 2, 2))))
+    assert x.min() > -1.0 and x.max() < 1.0
+    mean_a = (c[0] - c[1]) / (c[0] + c[1])
+    se = np.std(x, axis=0) / np.sqrt(len(x))
+    assert np.all(np.abs(x.mean(axis=0) - mean_a) < 4 * se)
+
+    cfg = dataclasses.replace(TINY, distribution="beta", init_concentration=1.0)
+    ppo = PPO(cfg, EscapeEnv())
+    env_params = ppo.env.default_params(scenario)
+    ts = ppo.init(jax.random.PRNGKey(0), env_params, cfg.schedule)
+    _, traj = jax.jit(ppo.rollout)(ts, env_params)
+    acts = np.asarray(traj.action)
+    assert acts.min() > -1.0 and acts.max() < 1.0 and acts.std() > 0.5  # kappa 1 at m ~ 0: arcsine-wide
+    m, spread, _ = ppo.policy(ts.params, ts.obs_norm, traj.obs, ts.update)
+    np.testing.assert_allclose(np.asarray(ppo.log_prob(m, spread, traj.action)), np.asarray(traj.log_prob),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ppo.act(ts.params, ts.obs_norm, traj.obs[0])), np.asarray(m[0]),
+                               rtol=0, atol=1e-7)  # the deterministic action is the mean (a batch rounds apart)
+    with pytest.raises(ValueError, match="final_log_std = -3.0 is the Gaussian policy's"):
+        PPOConfig(distribution="beta", final_log_std=-3.0)
+    with pytest.raises(ValueError, match="init_concentration = 0.0 must be a positive number"):
+        PPOConfig(distribution="beta", init_concentration=0.0)
+    with pytest.raises(ValueError, match="ppo.distribution = 'cauchy'"):
+        PPOConfig(distribution="cauchy")
+    assert "distribution" not in PPOConfig().to_dict() and PPOConfig(distribution="beta").to_dict()["distribution"] == "beta"
+
+
 def test_ppo_trains_on_the_papers_r_pv():
     """With pv_weight 1 PPO is paid R_pv = gamma Phi(t+1) - Phi(t) (the potential form) on top of the
     other terms: one rollout with R_pv and one without, from the same state and key (the same actions:

@@ -19,9 +19,14 @@ from evade.environment.env import EnvParams, EnvState, EscapeEnv
 from evade.learners import flight
 from evade.learners.common import LearningRateSchedule, learning_rate, training_params
 from evade.learners.config import LearnerConfig
-from evade.learners.networks import Critic, GaussianActor, gaussian_entropy, gaussian_log_prob, init_network
+from evade.learners.networks import (BetaActor, Critic, GaussianActor, beta_concentrations, beta_entropy,
+                                     beta_log_prob, beta_sample,
+                                     gaussian_entropy, gaussian_log_prob, init_network)
 
-__all__ = ["PPO", "PPOConfig", "LearningRateSchedule", "learning_rate", "ObsNorm", "TrainState", "Transition",
+DISTRIBUTIONS = ("gaussian", "beta")
+"""The policy's distribution (PPOConfig.distribution)."""
+
+__all__ = ["PPO", "PPOConfig", "DISTRIBUTIONS", "LearningRateSchedule", "learning_rate", "ObsNorm", "TrainState", "Transition",
            "approx_kl", "clip_fraction", "explained_variance"]
 
 
@@ -72,6 +77,23 @@ class PPOConfig(LearnerConfig):
     so the advantages say nothing about the rate; with a small exploration noise no sample then
     reverses the pull, and the full pull is a trap. The penalty moves such means to 0, from where
     the noise reaches both ways (docs/training.md, "The final policy")."""
+    distribution: str = field(default="gaussian", metadata={"choices": DISTRIBUTIONS})
+    """The policy's distribution. gaussian: a Gaussian with a state-independent log-std, its samples
+    clipped to the range by the environment, the deterministic action its clipped mean (the common
+    PPO policy). beta: a Beta on the range (evade.learners.networks.BetaActor), the deterministic
+    action its mean. Measured: the Gaussian's clipped samples average less than its mean where the
+    mean nears a limit, so the noisy flights PPO trains on are not the deterministic flight that is
+    judged, and the mean is pushed past the limit, into the full pull (docs/training.md, "The
+    clip's bias"); a Beta's samples are never clipped."""
+    init_concentration: float = 2.0
+    """distribution "beta": the concentration kappa at the start (2: uniform on the range at a mean
+    of 0; below 2 the mass leans to the limits, as a clipped wide Gaussian's); learned after, unless
+    final_concentration is set."""
+    final_concentration: float | None = None
+    """distribution "beta". None: kappa is a learned parameter. A number: kappa is not learned but
+    moves geometrically (log kappa linearly) from init_concentration to this over the first
+    `anneal_fraction` of the run, then held: the Beta's final_log_std (a std of about 1 / sqrt(kappa)
+    at a mean of 0)."""
     normalize_obs: bool = True
     """Running mean/std normalisation of observations (stored in checkpoints)."""
     init_log_std: float = 0.0
@@ -144,12 +166,33 @@ class PPOConfig(LearnerConfig):
         if not self.lagrange_min <= self.lagrange_init <= self.lagrange_max:
             raise ValueError(f"ppo.lagrange_init = {self.lagrange_init!r} must lie in [ppo.lagrange_min, "
                              f"ppo.lagrange_max] = [{self.lagrange_min!r}, {self.lagrange_max!r}]")
+        if self.distribution not in DISTRIBUTIONS:
+            raise ValueError(f"ppo.distribution = {self.distribution!r}; allowed: {', '.join(DISTRIBUTIONS)}")
+        for name, none in (("init_concentration", False), ("final_concentration", True)):
+            v = getattr(self, name)
+            if not (none and v is None) and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0.0):
+                raise ValueError(f"ppo.{name} = {v!r} must be a positive number" + (" or None" if none else ""))
+        if self.final_concentration is not None and self.distribution != "beta":
+            raise ValueError(f"ppo.final_concentration = {self.final_concentration!r} is the Beta policy's; "
+                             f"ppo.distribution is {self.distribution!r}")
+        if self.distribution == "beta":
+            for name, default in (("final_log_std", None), ("init_log_std", 0.0), ("bound_coef", 0.0)):
+                if getattr(self, name) != default:
+                    raise ValueError(f"ppo.{name} = {getattr(self, name)!r} is the Gaussian policy's; ppo.distribution "
+                                     f"= 'beta' has no log-std and no mean outside the range")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
             v = getattr(self, name)
             if not 0.0 < v <= 1.0:
                 raise ValueError(f"ppo.{name} = {v!r} must be in (0.0, 1.0]")
+
+
+    def to_dict(self, schedule: bool = False) -> dict:
+        d = super().to_dict(schedule)
+        if d["distribution"] == "gaussian":  # the default: the config runs recorded before the option
+            del d["distribution"]
+        return d
 
 
 class ObsNorm(NamedTuple):
@@ -229,7 +272,8 @@ class PPO:
     def __init__(self, config: PPOConfig, env: EscapeEnv):
         self.config = config
         self.env = env.observing(config.observation)  # the config decides what the actor observes
-        self.actor = GaussianActor(config.arch, init_log_std=config.init_log_std)
+        self.beta = config.distribution == "beta"
+        self.actor = BetaActor(config.arch, init_concentration=config.init_concentration) if self.beta else GaussianActor(config.arch, init_log_std=config.init_log_std)
         self.critic = Critic(config.arch)
 
     def __hash__(self):
@@ -308,13 +352,34 @@ class PPO:
             d, o.residual_velocity_mps.astype(jnp.float32))
 
     def policy(self, params, norm: ObsNorm, obs, update=None):
-        """Mean, log-std and value. `update` (updates done) sets an annealed log-std
+        """Mean, spread and value. The spread is the Gaussian's log-std, or the Beta's concentrations
+        (..., 2, action_size) (config.distribution). `update` (updates done) sets an annealed log-std
         (config.final_log_std); without it, or with a learned log-std, the actor's parameter is used."""
         x = normalize(norm, obs, self.config.normalize_obs)
-        mean, log_std = self.actor.apply(params["actor"], x)
-        if update is not None and self.config.final_log_std is not None:
+        mean, log_std = self.actor.apply(params["actor"], x)  # a Beta's: its mean and log-concentration
+        c = self.config
+        if update is not None and c.final_log_std is not None:
             log_std = jnp.broadcast_to(self.annealed_log_std(update), log_std.shape)
+        if self.beta:
+            if update is not None and c.final_concentration is not None:
+                log_std = jnp.broadcast_to(self.annealed(update, jnp.log(c.init_concentration),
+                                                         jnp.log(c.final_concentration)), log_std.shape)
+            return mean, beta_concentrations(mean, log_std), self.critic.apply(params["critic"], x)
         return mean, log_std, self.critic.apply(params["critic"], x)
+
+    def sample(self, key, mean, spread):
+        """An action drawn from the policy (policy's mean and spread) and its log-probability."""
+        if self.beta:
+            action = beta_sample(key, spread)
+            return action, beta_log_prob(spread, action)
+        action = mean + jnp.exp(spread) * jax.random.normal(key, mean.shape, jnp.float32)
+        return action, gaussian_log_prob(mean, spread, action)
+
+    def log_prob(self, mean, spread, action):
+        return beta_log_prob(spread, action) if self.beta else gaussian_log_prob(mean, spread, action)
+
+    def entropy(self, spread):
+        return beta_entropy(spread) if self.beta else gaussian_entropy(spread)
 
     def annealed_log_std(self, update):
         """The scheduled log-std after `update` updates (config.final_log_std)."""
@@ -336,9 +401,8 @@ class PPO:
         def one(carry, _):
             env_state, obs, key, t = carry
             key, k_act, k_env = jax.random.split(key, 3)
-            mean, log_std, value = self.policy(ts.params, ts.obs_norm, obs, ts.update)
-            action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape, jnp.float32)
-            log_prob = gaussian_log_prob(mean, log_std, action)
+            mean, spread, value = self.policy(ts.params, ts.obs_norm, obs, ts.update)
+            action, log_prob = self.sample(k_act, mean, spread)
             t = t + 1
             obs_next, env_state, reward, terminated, truncated, info = batched_step(
                 jax.random.split(k_env, c.num_envs), env_state, action, env_params,
@@ -373,15 +437,15 @@ class PPO:
 
     def loss(self, params, norm, batch: Transition, adv, targets, update=None):
         c = self.config
-        mean, log_std, value = self.policy(params, norm, batch.obs, update)
-        log_prob = gaussian_log_prob(mean, log_std, batch.action)
+        mean, spread, value = self.policy(params, norm, batch.obs, update)
+        log_prob = self.log_prob(mean, spread, batch.action)
         logratio = log_prob - batch.log_prob
         ratio = jnp.exp(logratio)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - c.clip_eps, 1.0 + c.clip_eps) * adv)
         policy_loss = -surrogate.mean()
         value_loss = 0.5 * jnp.mean((value - targets) ** 2)
-        entropy = gaussian_entropy(log_std)
+        entropy = jnp.mean(self.entropy(spread))  # a Beta's is per observation
         total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
         if c.bound_coef:
             total = total + c.bound_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(mean) - 1.0) ** 2, axis=-1))
@@ -453,6 +517,6 @@ class PPO:
         return jax.lax.scan(one, ts, None, n_updates)
 
     def act(self, params, norm: ObsNorm, obs):
-        """The deterministic action (the mean), clipped to the action range."""
+        """The deterministic action (the mean), clipped to the action range (a Beta's mean lies in it)."""
         mean, _, _ = self.policy(params, norm, obs)
         return jnp.clip(mean, -1.0, 1.0)
