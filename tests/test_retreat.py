@@ -44,6 +44,24 @@ def test_scale_zero_is_the_deterministic_flight(run):
     assert row["det_evasion_distance_m"] == det["evasion_distance_m"]
 
 
+def test_expected_clip_is_the_clipped_gaussians_mean(run):
+    """expected_clip against the integral of clip(x) over N(mean, std^2) (scipy quad), inside, at and
+    beyond the limits; at std 0 the clipped mean. At s = 0 the expected-action flight is the
+    deterministic one."""
+    from scipy import integrate, stats
+
+    for mean, std in ((0.0, 1.0), (0.7, 0.3), (1.0, 0.2), (-1.4, 0.8), (3.0, 1.0), (0.2, 0.05)):
+        want = integrate.quad(lambda x: np.clip(x, -1, 1) * stats.norm.pdf(x, mean, std), mean - 12 * std,
+                              mean + 12 * std, points=[-1.0, 1.0], epsabs=1e-13)[0]
+        assert float(rt.expected_clip(np.float64(mean), np.float64(std))) == pytest.approx(want, abs=1e-10)
+    assert float(rt.expected_clip(np.float64(1.0), np.float64(0.2))) == pytest.approx(1 - 0.2 / np.sqrt(2 * np.pi), abs=1e-9)
+    assert float(rt.expected_clip(np.float64(1.7), np.float64(0.0))) == 1.0
+    agent, result = run
+    row = next(r for r in result["rows"] if r["noise_scale"] == 0.0)
+    assert row["expected_action_distance_m"] == pytest.approx(row["det_evasion_distance_m"], abs=1e-6)
+    assert row["expected_action_velocity_mps"] == pytest.approx(row["det_residual_velocity_mps"], abs=1e-6)
+
+
 def test_reward_final_is_eq10_of_each_episode(run):
     """At every scale each episode's R_f is eq. 10-11's of its own outcome (the tiny agent crashes
     deterministically, R_f = 0; under noise it is captured, R_f = d)."""

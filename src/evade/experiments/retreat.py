@@ -11,7 +11,11 @@ clipping the action as in training, and report per s the escape probability, the
 distance, the mean terminal reward R_f (unscaled) and the mean discounted training return
 sum_t gamma^t r_t reward_scale (truncation bootstrapped from the critic, as PPO does). The critic's
 value at the initial observation stands beside them: trained on the s = 1 returns, it should
-predict the s = 1 row's return. The log-std is the learned one, or the annealed one at the
+predict the s = 1 row's return. Beside each row, one deterministic flight of the expected action
+the environment flies at that scale, E[clip(mean + s std N(0, 1), -1, 1)] (closed form,
+`expected_clip`): where the noisy flights' median lies on it, the gap between the noisy and the
+deterministic flight is the clip's bias (near a limit the clipped samples average less than the
+mean), not their spread (docs/training.md, "The clip's bias"). The log-std is the learned one, or the annealed one at the
 checkpoint's update (config.final_log_std); the reward weights are those of that update.
 
 All episodes of one scale fly in one jitted loop, vmapped over PRNG keys
@@ -41,10 +45,12 @@ DEFAULT_EPISODES = 256
 DEFAULT_SEED = 0
 COLUMNS = ("label", "agent", "update", "std_alpha_rate", "std_heel_rate", "det_escaped", "det_evasion_distance_m",
            "det_residual_velocity_mps", "noise_scale", "episodes", "escape_probability", "evasion_distance_median_m",
-           "reward_final_mean", "discounted_return_mean", "critic_value_initial")
+           "reward_final_mean", "discounted_return_mean", "critic_value_initial", "expected_action_distance_m",
+           "expected_action_velocity_mps")
 """std_*: exp(log_std) per action dimension (fractions of the rate limit); det_*: the deterministic
 flight (evade.learners.flight.fly_agent); critic_value_initial: V(o_0), to compare with the s = 1
-row's discounted_return_mean."""
+row's discounted_return_mean; expected_action_*: the deterministic flight of the expected clipped
+action at the row's scale (expected_action_flight; at s = 0 the det_* flight)."""
 
 
 EPISODE_KEYS = ("evasion_distance_m", "residual_velocity_mps", "escaped", "crashed", "reward_final",
@@ -59,6 +65,43 @@ class RetreatError(ValueError):
 def final_update(agent: Agent) -> int:
     """The updates done at the agent's checkpoint (its annealing clock)."""
     return int(agent.meta.get("update", agent.learner.config.num_updates))
+
+
+def expected_clip(mean, std):
+    """E[clip(X, -1, 1)] for X ~ N(mean, std^2), elementwise; clip(mean) at std 0."""
+    from jax.scipy.stats import norm
+
+    safe = jnp.maximum(std, 1e-12)
+    a, b = (-1.0 - mean) / safe, (1.0 - mean) / safe
+    e = (norm.cdf(-b) - norm.cdf(a) + mean * (norm.cdf(b) - norm.cdf(a)) + safe * (norm.pdf(a) - norm.pdf(b)))
+    return jnp.where(std > 0, e, jnp.clip(mean, -1.0, 1.0))
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def expected_action_flight(learner, max_steps: int, env_params, params, norm, update, scale) -> tuple:
+    """The scenario's engagement flown with a = expected_clip(mean, scale exp(log_std)) at every
+    step: (evasion distance, residual velocity)."""
+    env = learner.env
+    obs, state = env.reset(jax.random.PRNGKey(0), env_params)
+    key = jax.random.PRNGKey(0)  # the engagement draws nothing from it without --randomize
+
+    def body(carry):
+        obs, state, ends, t = carry
+        mean, log_std, _ = learner.policy(params, norm, obs, update)
+        action = expected_clip(mean, scale * jnp.exp(log_std))
+        obs2, state2, _, _, _, info = env.step(key, state, action, env_params, False)
+        live = ~state.done
+        ends = tuple(jnp.where(live, info[k], v) for k, v in
+                     zip(("evasion_distance_m", "residual_velocity_mps"), ends))
+        obs, state = jax.tree_util.tree_map(lambda a, b: jnp.where(live, b, a), (obs, state), (obs2, state2))
+        return obs, state, ends, t + 1
+
+    def more(carry):
+        return ~carry[1].done & (carry[3] < max_steps)
+
+    zero = jnp.zeros((), jnp.float64)
+    _, _, ends, _ = jax.lax.while_loop(more, body, (obs, state, (zero, zero), jnp.zeros((), jnp.int32)))
+    return ends
 
 
 @partial(jax.jit, static_argnums=(0, 1))
@@ -105,8 +148,9 @@ def noisy_flights(learner, max_steps: int, env_params, params, norm, update, sca
 def measure(label: str, agent: Agent, episodes: int = DEFAULT_EPISODES, seed: int = DEFAULT_SEED,
             scales=NOISE_SCALES) -> list[dict]:
     """The agent's rows (COLUMNS), one per noise scale."""
-    if agent.algo != "ppo":
-        raise RetreatError(f"{label}: a {agent.algo} agent; the retreat is measured on PPO's Gaussian policy")
+    if agent.algo != "ppo" or agent.learner.beta:
+        kind = "a Beta-policy PPO" if agent.algo == "ppo" else f"a {agent.algo}"
+        raise RetreatError(f"{label}: {kind} agent; the retreat is measured on PPO's Gaussian policy")
     if episodes < 1:
         raise RetreatError(f"--episodes {episodes}: need at least one episode")
     learner, scenario = agent.learner, agent.scenario
@@ -119,6 +163,9 @@ def measure(label: str, agent: Agent, episodes: int = DEFAULT_EPISODES, seed: in
         f = jax.device_get(noisy_flights(learner, scenario.config.max_steps, env_params, agent.params,
                                          agent.obs_norm, jnp.int32(update), jnp.float32(s), keys))
         std = np.asarray(f["std"], float)
+        exp_d, exp_v = jax.device_get(expected_action_flight(learner, scenario.config.max_steps, env_params,
+                                                             agent.params, agent.obs_norm, jnp.int32(update),
+                                                             jnp.float32(s)))
         rows.append({"label": label, "agent": str(agent.path), "update": update, "std_alpha_rate": float(std[0]),
                      "std_heel_rate": float(std[1]), "det_escaped": det["escaped"],
                      "det_evasion_distance_m": det["evasion_distance_m"],
@@ -128,6 +175,7 @@ def measure(label: str, agent: Agent, episodes: int = DEFAULT_EPISODES, seed: in
                      "reward_final_mean": float(np.mean(f["reward_final"])),
                      "discounted_return_mean": float(np.mean(f["discounted_return"])),
                      "critic_value_initial": float(f["value0"]),
+                     "expected_action_distance_m": float(exp_d), "expected_action_velocity_mps": float(exp_v),
                      "per_episode": {k: np.asarray(f[k]) for k in EPISODE_KEYS}})
     return rows
 
