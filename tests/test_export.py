@@ -15,7 +15,8 @@ from evade.learners.flight import fly_agent
 from evade.learners.registry import load_agent
 from evade.experiments.training import train_ppo
 from evade.learners.ddpg import DDPG, DDPGConfig
-from evade.learners.ppo import PPOConfig
+from evade.learners.networks import init_network
+from evade.learners.ppo import PPO, PPOConfig
 from evade.learners.sac import SAC, SACConfig
 
 onnx = pytest.importorskip("onnx")
@@ -75,11 +76,18 @@ def test_npz_actions_equal_jax(tmp_path, agent, observations):
         assert z["W0"].shape == (8, 16)
 
 
-@pytest.mark.parametrize("learner_cls,config", [(SAC, SACConfig(arch=(8, 8))), (DDPG, DDPGConfig(arch=(8, 8)))],
-                         ids=["sac", "ddpg"])
+@pytest.mark.parametrize("learner_cls,config", [(SAC, SACConfig(arch=(8, 8))), (DDPG, DDPGConfig(arch=(8, 8))),
+                                                (PPO, PPOConfig(arch=(8, 8), distribution="beta",
+                                                                normalize_obs=False))],
+                         ids=["sac", "ddpg", "ppo-beta"])
 def test_tanh_actors_export(tmp_path, learner_cls, config, observations):
     learner = learner_cls(config, EscapeEnv())
-    params = learner.init_params(jax.random.PRNGKey(1))
+    if learner_cls is PPO:  # a Beta policy's deterministic action, its mean, is tanh of the MLP
+        x = jnp.zeros(8, jnp.float32)
+        params = {"actor": init_network(learner.actor, jax.random.PRNGKey(1), x),
+                  "critic": init_network(learner.critic, jax.random.PRNGKey(2), x)}
+    else:
+        params = learner.init_params(jax.random.PRNGKey(1))
     # Scale the last layer up so tanh leaves its linear range: the squash itself is tested.
     mlp = params["actor"]["params"]["MLP_0"]
     mlp["Dense_2"]["kernel"] = mlp["Dense_2"]["kernel"] * 300.0

@@ -198,6 +198,14 @@ def test_beta_policy_against_scipy(scenario):
                                rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(ppo.act(ts.params, ts.obs_norm, traj.obs[0])), np.asarray(m[0]),
                                rtol=0, atol=1e-7)  # the deterministic action is the mean (a batch rounds apart)
+    # The ES searches the mean network only: the concentration leaves the deterministic action alone.
+    from evade.learners import es
+
+    assert set(es.search_space(ts.params["actor"])) == {"MLP_0"}
+    moved = es.perturb(ts.params["actor"], jax.random.PRNGKey(3), 0, 0.1)
+    assert np.array_equal(moved["params"]["log_concentration"], ts.params["actor"]["params"]["log_concentration"])
+    assert not np.array_equal(moved["params"]["MLP_0"]["Dense_0"]["kernel"],
+                              ts.params["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"])
     with pytest.raises(ValueError, match="final_log_std = -3.0 is the Gaussian policy's"):
         PPOConfig(distribution="beta", final_log_std=-3.0)
     with pytest.raises(ValueError, match="init_concentration = 0.0 must be a positive number"):

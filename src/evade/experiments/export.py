@@ -6,7 +6,8 @@ an observation option, evade.environment.env.OBSERVATIONS, takes its longer obse
 
 What the exported actor contains is exactly what `learner.act(params, obs_norm, obs)` computes:
 - PPO: the running observation normalisation (obs - mean) / sqrt(var + 1e-8) when the run used it,
-  the mean head of the GaussianActor (Dense-ReLU layers, then a Dense to 2), and the clip to [-1, 1];
+  the mean head of the GaussianActor (Dense-ReLU layers, then a Dense to 2), and the clip to [-1, 1]
+  (a Beta policy, `--distribution beta`: its mean, the tanh of that head);
 - SAC: the mean half of the actor's output, squashed by tanh;
 - DDPG: the actor's output, squashed by tanh.
 No critic, no log-std, no optimiser state. Everything is float32, as the networks are.
@@ -81,7 +82,7 @@ def actor_arrays(learner, params: dict, obs_norm=None, meta: dict | None = None)
     mean = np.zeros(obs_size, np.float32)
     std = np.ones(obs_size, np.float32)
     if isinstance(learner, PPO):
-        output = "clip"
+        output = "tanh" if learner.beta else "clip"
         if learner.config.normalize_obs:
             if obs_norm is None:
                 raise ExportError("this PPO run normalises observations but no obs_norm was given")

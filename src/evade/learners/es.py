@@ -113,9 +113,14 @@ def accept(best_velocity_mps, ok, velocity_mps, rule: str = "sequential") -> jnp
 # Candidates: the perturbed actor.
 
 
+SPREAD_PARAMS = ("log_std", "log_concentration")
+"""The actor's exploration parameters (the Gaussian's log-std, the Beta's log-concentration): they
+leave the deterministic policy unchanged, so the strategies leave them alone."""
+
+
 def _perturbed_leaf(path) -> bool:
-    """Every leaf of the actor but its log-std (which leaves the deterministic policy unchanged)."""
-    return not any(getattr(p, "key", None) == "log_std" for p in path)
+    """Every leaf of the actor but its spread (SPREAD_PARAMS)."""
+    return not any(getattr(p, "key", None) in SPREAD_PARAMS for p in path)
 
 
 def perturb(parent, key, index, std):
@@ -135,8 +140,8 @@ def perturb(parent, key, index, std):
 
 def search_space(actor):
     """The part of the actor a strategy searches (its flat vector is what evosax sees): every leaf
-    but the log-std."""
-    return {k: v for k, v in actor["params"].items() if k != "log_std"}
+    but the spread (SPREAD_PARAMS)."""
+    return {k: v for k, v in actor["params"].items() if k not in SPREAD_PARAMS}
 
 
 def with_search_space(actor, part):
