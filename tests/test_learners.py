@@ -154,7 +154,8 @@ def test_beta_policy_against_scipy(scenario):
     actor gives; and a rollout whose stored log-probabilities are the policy's of the stored actions."""
     import scipy.stats as st
 
-    from evade.learners.networks import BETA_MIN, BetaActor, beta_concentrations, beta_entropy, beta_log_prob, beta_sample
+    from evade.learners.networks import (BETA_MIN, BetaActor, beta_concentrations, beta_entropy, beta_log_prob,
+                                         beta_sample)
 
     rng = np.random.default_rng(1)
     w0, b0 = rng.normal(size=(8, 4)).astype(np.float32), rng.normal(size=4).astype(np.float32)
@@ -210,9 +211,12 @@ def test_beta_policy_against_scipy(scenario):
         PPOConfig(distribution="beta", final_log_std=-3.0)
     with pytest.raises(ValueError, match="init_concentration = 0.0 must be a positive number"):
         PPOConfig(distribution="beta", init_concentration=0.0)
+    with pytest.raises(ValueError, match="final_concentration = 100.0 is the Beta policy's"):
+        PPOConfig(final_concentration=100.0)
     with pytest.raises(ValueError, match="ppo.distribution = 'cauchy'"):
         PPOConfig(distribution="cauchy")
-    assert "distribution" not in PPOConfig().to_dict() and PPOConfig(distribution="beta").to_dict()["distribution"] == "beta"
+    assert "distribution" not in PPOConfig().to_dict()  # the default: run configs recorded before the option
+    assert PPOConfig(distribution="beta").to_dict()["distribution"] == "beta"
 
 
 def test_ppo_trains_on_the_papers_r_pv():

@@ -54,7 +54,9 @@ def test_expected_clip_is_the_clipped_gaussians_mean(run):
         want = integrate.quad(lambda x: np.clip(x, -1, 1) * stats.norm.pdf(x, mean, std), mean - 12 * std,
                               mean + 12 * std, points=[-1.0, 1.0], epsabs=1e-13)[0]
         assert float(rt.expected_clip(np.float64(mean), np.float64(std))) == pytest.approx(want, abs=1e-10)
-    assert float(rt.expected_clip(np.float64(1.0), np.float64(0.2))) == pytest.approx(1 - 0.2 / np.sqrt(2 * np.pi), abs=1e-9)
+    # at the limit: 1 - std phi(0), the clipped upper half's shortfall
+    assert float(rt.expected_clip(np.float64(1.0), np.float64(0.2))) == pytest.approx(1 - 0.2 / np.sqrt(2 * np.pi),
+                                                                                 abs=1e-9)
     assert float(rt.expected_clip(np.float64(1.7), np.float64(0.0))) == 1.0
     agent, result = run
     row = next(r for r in result["rows"] if r["noise_scale"] == 0.0)

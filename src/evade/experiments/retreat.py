@@ -15,8 +15,9 @@ predict the s = 1 row's return. Beside each row, one deterministic flight of the
 the environment flies at that scale, E[clip(mean + s std N(0, 1), -1, 1)] (closed form,
 `expected_clip`): where the noisy flights' median lies on it, the gap between the noisy and the
 deterministic flight is the clip's bias (near a limit the clipped samples average less than the
-mean), not their spread (docs/training.md, "The clip's bias"). The log-std is the learned one, or the annealed one at the
-checkpoint's update (config.final_log_std); the reward weights are those of that update.
+mean), not their spread (docs/training.md, "The clip's bias"). The log-std is the learned one, or
+the annealed one at the checkpoint's update (config.final_log_std); the reward weights are those
+of that update.
 
 All episodes of one scale fly in one jitted loop, vmapped over PRNG keys
 `split(PRNGKey(seed), episodes)` shared by every scale (common random numbers); episode i draws its

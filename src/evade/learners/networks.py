@@ -79,9 +79,9 @@ class BetaActor(nn.Module):
     (1 - m) kappa / 2). kappa = 2 at m = 0 is the uniform distribution; below 2 the mass leans to
     the limits, as a clipped wide Gaussian's. Returns the mean action and log(kappa), as the
     Gaussian actor its mean and log-std (beta_concentrations makes alpha and beta of them). Every
-    sample lies in the range, so the environment's clip
-    never acts: the mean action is the average of the actions flown, where a Gaussian's clipped
-    samples average less than its mean near a limit (docs/training.md, "The clip's bias")."""
+    sample lies in the range, so the environment's clip never acts: the mean action is the average
+    of the actions flown, where a Gaussian's clipped samples average less than its mean near a
+    limit (docs/training.md, "The clip's bias")."""
 
     hidden: Sequence[int]
     action_size: int = 2

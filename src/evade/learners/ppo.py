@@ -20,14 +20,13 @@ from evade.learners import flight
 from evade.learners.common import LearningRateSchedule, learning_rate, training_params
 from evade.learners.config import LearnerConfig
 from evade.learners.networks import (BetaActor, Critic, GaussianActor, beta_concentrations, beta_entropy,
-                                     beta_log_prob, beta_sample,
-                                     gaussian_entropy, gaussian_log_prob, init_network)
+                                     beta_log_prob, beta_sample, gaussian_entropy, gaussian_log_prob, init_network)
 
 DISTRIBUTIONS = ("gaussian", "beta")
 """The policy's distribution (PPOConfig.distribution)."""
 
-__all__ = ["PPO", "PPOConfig", "DISTRIBUTIONS", "LearningRateSchedule", "learning_rate", "ObsNorm", "TrainState", "Transition",
-           "approx_kl", "clip_fraction", "explained_variance"]
+__all__ = ["PPO", "PPOConfig", "DISTRIBUTIONS", "LearningRateSchedule", "learning_rate", "ObsNorm", "TrainState",
+           "Transition", "approx_kl", "clip_fraction", "explained_variance"]
 
 
 @dataclass(frozen=True)
@@ -84,7 +83,10 @@ class PPOConfig(LearnerConfig):
     action its mean. Measured: the Gaussian's clipped samples average less than its mean where the
     mean nears a limit, so the noisy flights PPO trains on are not the deterministic flight that is
     judged, and the mean is pushed past the limit, into the full pull (docs/training.md, "The
-    clip's bias"); a Beta's samples are never clipped."""
+    clip's bias"); a Beta's samples are never clipped. Measured: that alone does not stop the walk
+    back to the full pull (a mean at the limit is a trap for the Beta too); with the paper's reward
+    and the concentration annealed, 1 of 9 final policies escaped at 65.83 m/s (docs/training.md,
+    "A policy without the clip")."""
     init_concentration: float = 2.0
     """distribution "beta": the concentration kappa at the start (2: uniform on the range at a mean
     of 0; below 2 the mass leans to the limits, as a clipped wide Gaussian's); learned after, unless
@@ -172,9 +174,11 @@ class PPOConfig(LearnerConfig):
             v = getattr(self, name)
             if not (none and v is None) and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0.0):
                 raise ValueError(f"ppo.{name} = {v!r} must be a positive number" + (" or None" if none else ""))
-        if self.final_concentration is not None and self.distribution != "beta":
-            raise ValueError(f"ppo.final_concentration = {self.final_concentration!r} is the Beta policy's; "
-                             f"ppo.distribution is {self.distribution!r}")
+        if self.distribution != "beta":
+            for name, default in (("init_concentration", 2.0), ("final_concentration", None)):
+                if getattr(self, name) != default:
+                    raise ValueError(f"ppo.{name} = {getattr(self, name)!r} is the Beta policy's; ppo.distribution "
+                                     f"is {self.distribution!r}")
         if self.distribution == "beta":
             for name, default in (("final_log_std", None), ("init_log_std", 0.0), ("bound_coef", 0.0)):
                 if getattr(self, name) != default:
@@ -273,7 +277,8 @@ class PPO:
         self.config = config
         self.env = env.observing(config.observation)  # the config decides what the actor observes
         self.beta = config.distribution == "beta"
-        self.actor = BetaActor(config.arch, init_concentration=config.init_concentration) if self.beta else GaussianActor(config.arch, init_log_std=config.init_log_std)
+        self.actor = (BetaActor(config.arch, init_concentration=config.init_concentration) if self.beta
+                      else GaussianActor(config.arch, init_log_std=config.init_log_std))
         self.critic = Critic(config.arch)
 
     def __hash__(self):
