@@ -207,7 +207,7 @@ def test_beta_policy_against_scipy(scenario):
     assert np.array_equal(moved["params"]["log_concentration"], ts.params["actor"]["params"]["log_concentration"])
     assert not np.array_equal(moved["params"]["MLP_0"]["Dense_0"]["kernel"],
                               ts.params["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"])
-    with pytest.raises(ValueError, match="final_log_std = -3.0 is the Gaussian policy's"):
+    with pytest.raises(ValueError, match="final_log_std = -3.0 is the Gaussian policy's; ppo.distribution is 'beta'"):
         PPOConfig(distribution="beta", final_log_std=-3.0)
     with pytest.raises(ValueError, match="init_concentration = 0.0 must be a positive number"):
         PPOConfig(distribution="beta", init_concentration=0.0)

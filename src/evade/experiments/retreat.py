@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evade.learners.checkpoint import CheckpointError
-from evade.learners.flight import fly_agent
+from evade.learners.flight import fly, fly_agent
 from evade.learners.registry import Agent, load_agent
 from evade.experiments.tables import markdown, write_table
 
@@ -80,29 +80,16 @@ def expected_clip(mean, std):
 
 @partial(jax.jit, static_argnums=(0, 1))
 def expected_action_flight(learner, max_steps: int, env_params, params, norm, update, scale) -> tuple:
-    """The scenario's engagement flown with a = expected_clip(mean, scale exp(log_std)) at every
-    step: (evasion distance, residual velocity)."""
-    env = learner.env
-    obs, state = env.reset(jax.random.PRNGKey(0), env_params)
-    key = jax.random.PRNGKey(0)  # the engagement draws nothing from it without --randomize
-
-    def body(carry):
-        obs, state, ends, t = carry
+    """The scenario's engagement flown (evade.learners.flight.fly) with a = expected_clip(mean, scale
+    exp(log_std)) at every step: (evasion distance, residual velocity)."""
+    def policy(obs):
         mean, log_std, _ = learner.policy(params, norm, obs, update)
-        action = expected_clip(mean, scale * jnp.exp(log_std))
-        obs2, state2, _, _, _, info = env.step(key, state, action, env_params, False)
-        live = ~state.done
-        ends = tuple(jnp.where(live, info[k], v) for k, v in
-                     zip(("evasion_distance_m", "residual_velocity_mps"), ends))
-        obs, state = jax.tree_util.tree_map(lambda a, b: jnp.where(live, b, a), (obs, state), (obs2, state2))
-        return obs, state, ends, t + 1
+        return expected_clip(mean, scale * jnp.exp(log_std))
 
-    def more(carry):
-        return ~carry[1].done & (carry[3] < max_steps)
-
-    zero = jnp.zeros((), jnp.float64)
-    _, _, ends, _ = jax.lax.while_loop(more, body, (obs, state, (zero, zero), jnp.zeros((), jnp.int32)))
-    return ends
+    key = jax.random.PRNGKey(0)
+    obs, state = learner.env.reset(key, env_params)
+    o = fly(learner.env, env_params, policy, obs, state, key, max_steps, batched=False)
+    return o.evasion_distance_m, o.residual_velocity_mps
 
 
 @partial(jax.jit, static_argnums=(0, 1))

@@ -71,6 +71,13 @@ class GaussianActor(nn.Module):
         return mean, log_std
 
 
+BETA_MIN = 1e-3
+"""The smallest concentration (a mean at +-1 in float32 would make one 0)."""
+BETA_EDGE = 1e-6
+"""A Beta sample is kept this far inside (0, 1): float32 sampling can return 0 or 1 exactly, where the
+log-density of concentrations above 1 is -inf."""
+
+
 class BetaActor(nn.Module):
     """A Beta policy on the action range (Chou, Maturana and Scherer 2017), parameterised by its mean
     and a state-independent concentration, as the Gaussian by its mean and log-std: per action
@@ -101,13 +108,6 @@ def beta_concentrations(mean, log_concentration):
     kappa = jnp.exp(log_concentration)
     conc = jnp.stack([0.5 * (1.0 + mean) * kappa, 0.5 * (1.0 - mean) * kappa], axis=-2)
     return jnp.maximum(conc, BETA_MIN)
-
-
-BETA_MIN = 1e-3
-"""The smallest concentration (a mean at +-1 in float32 would make one 0)."""
-BETA_EDGE = 1e-6
-"""A Beta sample is kept this far inside (0, 1): float32 sampling can return 0 or 1 exactly, where the
-log-density of concentrations above 1 is -inf."""
 
 
 def beta_sample(key, conc):

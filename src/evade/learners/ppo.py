@@ -8,7 +8,7 @@ batch together. The inner steps (rollout, advantages, loss, update) are top-leve
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import ClassVar, NamedTuple
 
 import jax
@@ -174,16 +174,14 @@ class PPOConfig(LearnerConfig):
             v = getattr(self, name)
             if not (none and v is None) and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0.0):
                 raise ValueError(f"ppo.{name} = {v!r} must be a positive number" + (" or None" if none else ""))
-        if self.distribution != "beta":
-            for name, default in (("init_concentration", 2.0), ("final_concentration", None)):
-                if getattr(self, name) != default:
-                    raise ValueError(f"ppo.{name} = {getattr(self, name)!r} is the Beta policy's; ppo.distribution "
-                                     f"is {self.distribution!r}")
-        if self.distribution == "beta":
-            for name, default in (("final_log_std", None), ("init_log_std", 0.0), ("bound_coef", 0.0)):
-                if getattr(self, name) != default:
-                    raise ValueError(f"ppo.{name} = {getattr(self, name)!r} is the Gaussian policy's; ppo.distribution "
-                                     f"= 'beta' has no log-std and no mean outside the range")
+        other = {"beta": ("final_log_std", "init_log_std", "bound_coef"),  # the other policy's options,
+                 "gaussian": ("init_concentration", "final_concentration")}[self.distribution]  # at their defaults
+        defaults = {f.name: f.default for f in fields(self)}
+        for name in other:
+            if getattr(self, name) != defaults[name]:
+                owner = "Gaussian" if self.distribution == "beta" else "Beta"
+                raise ValueError(f"ppo.{name} = {getattr(self, name)!r} is the {owner} policy's; ppo.distribution "
+                                 f"is {self.distribution!r}")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
@@ -376,9 +374,9 @@ class PPO:
         """An action drawn from the policy (policy's mean and spread) and its log-probability."""
         if self.beta:
             action = beta_sample(key, spread)
-            return action, beta_log_prob(spread, action)
-        action = mean + jnp.exp(spread) * jax.random.normal(key, mean.shape, jnp.float32)
-        return action, gaussian_log_prob(mean, spread, action)
+        else:
+            action = mean + jnp.exp(spread) * jax.random.normal(key, mean.shape, jnp.float32)
+        return action, self.log_prob(mean, spread, action)
 
     def log_prob(self, mean, spread, action):
         return beta_log_prob(spread, action) if self.beta else gaussian_log_prob(mean, spread, action)
