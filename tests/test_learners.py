@@ -219,6 +219,49 @@ def test_beta_policy_against_scipy(scenario):
     assert PPOConfig(distribution="beta").to_dict()["distribution"] == "beta"
 
 
+def test_noise_hold_keeps_the_draw_over_its_window(scenario):
+    """noise_hold 4: within a window of 4 agent steps every environment's standardised Gaussian
+    noise (action - mean) / std is one number, and the next window draws a new one; the logged
+    log-probability is the per-step density of the action flown; noise_hold 1 is the paper's per-step
+    draw, bit for bit the default. The Beta's held key gives consecutive samples that move with the
+    mean only (a correlation near 1), where per-step draws are independent (near 0)."""
+    env_params = EscapeEnv().default_params(scenario)
+
+    def roll(**kw):
+        cfg = dataclasses.replace(TINY, rollout_steps=16, minibatches=1, **kw)
+        ppo = PPO(cfg, EscapeEnv())
+        ts = ppo.init(jax.random.PRNGKey(0), env_params, cfg.schedule)
+        _, traj = jax.jit(ppo.rollout)(ts, env_params)
+        mean, spread, _ = ppo.policy(ts.params, ts.obs_norm, traj.obs, ts.update)
+        np.testing.assert_allclose(np.asarray(ppo.log_prob(mean, spread, traj.action)), np.asarray(traj.log_prob),
+                                   rtol=1e-5, atol=1e-5)
+        return ppo, traj, mean, spread
+
+    _, traj, mean, spread = roll(noise_hold=4)
+    eps = np.asarray((traj.action - mean) / jnp.exp(spread))  # (16 steps, envs, 2)
+    windows = eps.reshape(4, 4, *eps.shape[1:])
+    np.testing.assert_allclose(windows, np.broadcast_to(windows[:, :1], windows.shape), rtol=0, atol=1e-4)
+    assert np.all(np.abs(np.diff(windows[:, 0], axis=0)) > 1e-3)  # a fresh draw per window
+    _, paper, _, _ = roll(noise_hold=1)
+    _, default, _, _ = roll()
+    np.testing.assert_array_equal(np.asarray(paper.action), np.asarray(default.action))
+    e1 = np.asarray((paper.action - mean) / jnp.exp(spread))
+    assert np.all(np.abs(np.diff(e1, axis=0)) > 1e-6)  # the default draws every step
+
+    def lag_one_correlation(traj):
+        a = np.asarray(traj.action)[:, :, 0]
+        return np.corrcoef(a[:-1].ravel(), a[1:].ravel())[0, 1]
+
+    beta = dict(distribution="beta", init_concentration=1.0)
+    held = roll(noise_hold=16, **beta)[1]
+    fresh = roll(**beta)[1]
+    assert lag_one_correlation(held) > 0.99 and abs(lag_one_correlation(fresh)) < 0.3
+    for bad in (0, 3, 2.0, True):
+        with pytest.raises(ValueError, match=f"ppo.noise_hold = {bad!r} must be a positive integer that divides"):
+            PPOConfig(noise_hold=bad)
+    assert "noise_hold" not in PPOConfig().to_dict() and PPOConfig(noise_hold=4).to_dict()["noise_hold"] == 4
+
+
 def test_ppo_trains_on_the_papers_r_pv():
     """With pv_weight 1 PPO is paid R_pv = gamma Phi(t+1) - Phi(t) (the potential form) on top of the
     other terms: one rollout with R_pv and one without, from the same state and key (the same actions:

@@ -96,6 +96,16 @@ class PPOConfig(LearnerConfig):
     moves geometrically (log kappa linearly) from init_concentration to this over the first
     `anneal_fraction` of the run, then held: the Beta's final_log_std (a std of about 1 / sqrt(kappa)
     at a mean of 0)."""
+    noise_hold: int = 1
+    """Agent steps over which the exploration noise is held (beyond the paper, which draws it every
+    step; 1 is the paper's). The mean is queried every step as before; the random draw behind the
+    sample (the Gaussian's standard normal, the Beta's generator key) is drawn afresh only every
+    `noise_hold` steps, so every step's action is still distributed as the policy says (its
+    log-probability is the per-step one) but consecutive steps' noise is the same, as with the
+    generalised state-dependent exploration of Raffin et al. 2022 (SB3's `sde_sample_freq`). At
+    0.01 s a step with a rate-limited command, noise drawn every step averages out over the
+    hundreds of steps a manoeuvre takes, and a flight explores little but the mean's own path. Must
+    divide rollout_steps, so that windows never span two rollouts (no state is carried)."""
     normalize_obs: bool = True
     """Running mean/std normalisation of observations (stored in checkpoints)."""
     init_log_std: float = 0.0
@@ -182,6 +192,10 @@ class PPOConfig(LearnerConfig):
                 owner = "Gaussian" if self.distribution == "beta" else "Beta"
                 raise ValueError(f"ppo.{name} = {getattr(self, name)!r} is the {owner} policy's; ppo.distribution "
                                  f"is {self.distribution!r}")
+        if isinstance(self.noise_hold, bool) or not isinstance(self.noise_hold, int) or self.noise_hold < 1 \
+                or self.rollout_steps % self.noise_hold:
+            raise ValueError(f"ppo.noise_hold = {self.noise_hold!r} must be a positive integer that divides "
+                             f"ppo.rollout_steps ({self.rollout_steps})")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
@@ -192,8 +206,9 @@ class PPOConfig(LearnerConfig):
 
     def to_dict(self, schedule: bool = False) -> dict:
         d = super().to_dict(schedule)
-        if d["distribution"] == "gaussian":  # the default: the config runs recorded before the option
-            del d["distribution"]
+        for name, paper in (("distribution", "gaussian"), ("noise_hold", 1)):
+            if d[name] == paper:  # the default: the config runs recorded before the option
+                del d[name]
         return d
 
 
@@ -402,10 +417,13 @@ class PPO:
         batched_step = jax.vmap(self.env.step_autoreset, in_axes=(0, 0, 0, None, None))
 
         def one(carry, _):
-            env_state, obs, key, t = carry
+            env_state, obs, key, t, held = carry
             key, k_act, k_env = jax.random.split(key, 3)
+            # A fresh draw at the start of each noise_hold window (t counts from 0, windows divide
+            # the rollout), the window's own within it.
+            held = jnp.where(t % c.noise_hold == 0, k_act, held)
             mean, spread, value = self.policy(ts.params, ts.obs_norm, obs, ts.update)
-            action, log_prob = self.sample(k_act, mean, spread)
+            action, log_prob = self.sample(held, mean, spread)
             t = t + 1
             obs_next, env_state, reward, terminated, truncated, info = batched_step(
                 jax.random.split(k_env, c.num_envs), env_state, action, env_params,
@@ -419,9 +437,10 @@ class PPO:
             tr = Transition(obs, action, log_prob, value, reward, done,
                             info["evasion_distance_m"].astype(jnp.float32),
                             info["residual_velocity_mps"].astype(jnp.float32), info["escaped"], env_reward)
-            return (env_state, obs_next, key, t), tr
+            return (env_state, obs_next, key, t, held), tr
 
-        (env_state, obs, key, t), traj = jax.lax.scan(one, (ts.env_state, ts.obs, ts.key, ts.t), None, c.rollout_steps)
+        (env_state, obs, key, t, _), traj = jax.lax.scan(
+            one, (ts.env_state, ts.obs, ts.key, ts.t, ts.key), None, c.rollout_steps)
         return ts._replace(env_state=env_state, obs=obs, key=key, t=t), traj
 
     def advantages(self, traj: Transition, last_value):
