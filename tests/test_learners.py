@@ -262,6 +262,41 @@ def test_noise_hold_keeps_the_draw_over_its_window(scenario):
     assert "noise_hold" not in PPOConfig().to_dict() and PPOConfig(noise_hold=4).to_dict()["noise_hold"] == 4
 
 
+def test_saturation_penalty_acts_on_the_pre_tanh_output(scenario):
+    """saturation_coef (the Beta's): the loss grows by coef * mean(sum(relu(|atanh m| - bound)^2)) over
+    the batch's means, and its gradient on the output layer's bias is coef * mean(2 relu(|z| - bound)
+    sign z), with no tanh' factor: at means of 0.99-0.9999, where tanh' is 1e-2 to 1e-4, the push
+    back is as strong as at the bound. Refused with the Gaussian and below 0."""
+    cfg = dataclasses.replace(TINY, distribution="beta", init_concentration=1.0)
+    on = PPO(dataclasses.replace(cfg, saturation_coef=0.7, saturation_bound=1.5), EscapeEnv())
+    off = PPO(cfg, EscapeEnv())
+    env_params = on.env.default_params(scenario)
+    ts = off.init(jax.random.PRNGKey(0), env_params, cfg.schedule)
+    _, traj = jax.jit(off.rollout)(ts, env_params)
+    actor = ts.params["actor"]["params"]["MLP_0"]
+    last = sorted(actor)[-1]
+    big = {**actor, last: {"kernel": actor[last]["kernel"] * 400.0, "bias": actor[last]["bias"] + 3.0}}
+    params = {**ts.params, "actor": {"params": {**ts.params["actor"]["params"], "MLP_0": big}}}
+    batch = jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:]), traj)
+    adv = jnp.asarray(np.random.default_rng(0).normal(size=batch.reward.shape), jnp.float32)
+    targets = jnp.zeros_like(adv)
+    mean = np.asarray(on.policy(params, ts.obs_norm, batch.obs)[0], np.float64)
+    z = np.arctanh(mean)
+    assert np.abs(mean).max() > 0.999 and np.abs(z).max() < 6  # saturated, where atanh is still exact
+    excess = np.maximum(np.abs(z) - 1.5, 0.0)
+    loss = lambda ppo, p: ppo.loss(p, ts.obs_norm, batch, adv, targets)[0]  # noqa: E731
+    assert float(loss(on, params) - loss(off, params)) == pytest.approx(0.7 * np.mean(np.sum(excess**2, -1)), rel=1e-3)
+    grad = lambda ppo: jax.grad(lambda p: loss(ppo, p))(params)["actor"]["params"]["MLP_0"][last]["bias"]  # noqa: E731
+    np.testing.assert_allclose(np.asarray(grad(on) - grad(off)), 0.7 * np.mean(2 * excess * np.sign(z), axis=0),
+                               rtol=2e-3, atol=1e-6)
+    with pytest.raises(ValueError, match="saturation_coef = 0.5 is the Beta policy's"):
+        PPOConfig(saturation_coef=0.5)
+    with pytest.raises(ValueError, match="saturation_bound = 0.0 must be a positive number"):
+        PPOConfig(distribution="beta", saturation_bound=0.0)
+    with pytest.raises(ValueError, match="saturation_coef = -1.0 must be a number >= 0"):
+        PPOConfig(distribution="beta", saturation_coef=-1.0)
+
+
 def test_ppo_trains_on_the_papers_r_pv():
     """With pv_weight 1 PPO is paid R_pv = gamma Phi(t+1) - Phi(t) (the potential form) on top of the
     other terms: one rollout with R_pv and one without, from the same state and key (the same actions:

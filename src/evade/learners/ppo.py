@@ -87,6 +87,14 @@ class PPOConfig(LearnerConfig):
     back to the full pull (a mean at the limit is a trap for the Beta too); with the paper's reward
     and the concentration annealed, 1 of 9 final policies escaped at 65.83 m/s (docs/training.md,
     "A policy without the clip")."""
+    saturation_coef: float = 0.0
+    """distribution "beta" (beyond the paper): weight of a penalty on the mean's pre-tanh output z =
+    atanh(m) beyond +-saturation_bound, saturation_coef * mean(sum(relu(|z| - saturation_bound)^2)).
+    A Beta's mean cannot leave the range, but a mean pushed to a limit saturates its tanh: the
+    gradient through it vanishes and the concentrated samples all fly the same rate (the full pull's
+    trap, docs/training.md). The penalty keeps |m| <= tanh(saturation_bound) in effect (0.964 at 2)."""
+    saturation_bound: float = 2.0
+    """distribution "beta": the pre-tanh bound of saturation_coef's penalty (> 0)."""
     init_concentration: float = 2.0
     """distribution "beta": the concentration kappa at the start (2: uniform on the range at a mean
     of 0; below 2 the mass leans to the limits, as a clipped wide Gaussian's); learned after, unless
@@ -185,7 +193,8 @@ class PPOConfig(LearnerConfig):
             if not (none and v is None) and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0.0):
                 raise ValueError(f"ppo.{name} = {v!r} must be a positive number" + (" or None" if none else ""))
         other = {"beta": ("final_log_std", "init_log_std", "bound_coef"),  # the other policy's options,
-                 "gaussian": ("init_concentration", "final_concentration")}[self.distribution]  # at their defaults
+                 "gaussian": ("init_concentration", "final_concentration", "saturation_coef",
+                              "saturation_bound")}[self.distribution]  # at their defaults
         defaults = {f.name: f.default for f in fields(self)}
         for name in other:
             if getattr(self, name) != defaults[name]:
@@ -196,6 +205,10 @@ class PPOConfig(LearnerConfig):
                 or self.rollout_steps % self.noise_hold:
             raise ValueError(f"ppo.noise_hold = {self.noise_hold!r} must be a positive integer that divides "
                              f"ppo.rollout_steps ({self.rollout_steps})")
+        for name, low in (("saturation_coef", None), ("saturation_bound", 0.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0.0 if low is None else v > low):
+                raise ValueError(f"ppo.{name} = {v!r} must be a " + ("number >= 0" if low is None else "positive number"))
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
@@ -471,6 +484,10 @@ class PPO:
         total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
         if c.bound_coef:
             total = total + c.bound_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(mean) - 1.0) ** 2, axis=-1))
+        if c.saturation_coef:  # the Beta's mean is tanh(z); atanh is exact while the penalty keeps |z| small
+            z = jnp.arctanh(jnp.clip(mean, -1.0 + 1e-6, 1.0 - 1e-6))
+            total = total + c.saturation_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(z) - c.saturation_bound) ** 2,
+                                                                 axis=-1))
         if c.mean_coef:
             total = total + c.mean_coef * jnp.mean(jnp.sum(mean**2, axis=-1))
         return total, (policy_loss, value_loss, entropy, approx_kl(logratio), clip_fraction(ratio, c.clip_eps))
