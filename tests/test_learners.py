@@ -147,7 +147,21 @@ def test_config_errors_name_the_field():
         parse_arch("256x3")
 
 
-def test_beta_policy_against_scipy(scenario):
+BETA = dataclasses.replace(TINY, distribution="beta", init_concentration=1.0)
+
+
+@pytest.fixture(scope="module")
+def beta_rollout(scenario):
+    """One rollout of the untrained TINY Beta policy (kappa 1) from reset key 0: (ppo, ts, env_params,
+    traj), shared by the tests of the Beta."""
+    ppo = PPO(BETA, EscapeEnv())
+    env_params = ppo.env.default_params(scenario)
+    ts = ppo.init(jax.random.PRNGKey(0), env_params, BETA.schedule)
+    _, traj = jax.jit(ppo.rollout)(ts, env_params)
+    return ppo, ts, env_params, traj
+
+
+def test_beta_policy_against_scipy(beta_rollout):
     """distribution "beta": the actor's mean action tanh(MLP) and concentrations ((1 + m) kappa / 2,
     (1 - m) kappa / 2) from hand-set weights; the action's log-density and entropy on [-1, 1] against
     scipy.stats.beta (the log 2 of a = 2 x - 1 included); samples inside the range with the mean the
@@ -187,11 +201,7 @@ def test_beta_policy_against_scipy(scenario):
     se = np.std(x, axis=0) / np.sqrt(len(x))
     assert np.all(np.abs(x.mean(axis=0) - mean_a) < 4 * se)
 
-    cfg = dataclasses.replace(TINY, distribution="beta", init_concentration=1.0)
-    ppo = PPO(cfg, EscapeEnv())
-    env_params = ppo.env.default_params(scenario)
-    ts = ppo.init(jax.random.PRNGKey(0), env_params, cfg.schedule)
-    _, traj = jax.jit(ppo.rollout)(ts, env_params)
+    ppo, ts, _, traj = beta_rollout
     acts = np.asarray(traj.action)
     assert acts.min() > -1.0 and acts.max() < 1.0 and acts.std() > 0.5  # kappa 1 at m ~ 0: arcsine-wide
     m, spread, _ = ppo.policy(ts.params, ts.obs_norm, traj.obs, ts.update)
@@ -219,60 +229,50 @@ def test_beta_policy_against_scipy(scenario):
     assert PPOConfig(distribution="beta").to_dict()["distribution"] == "beta"
 
 
-def test_noise_hold_keeps_the_draw_over_its_window(scenario):
+def test_noise_hold_keeps_the_draw_over_its_window(scenario, beta_rollout):
     """noise_hold 4: within a window of 4 agent steps every environment's standardised Gaussian
     noise (action - mean) / std is one number, and the next window draws a new one; the logged
-    log-probability is the per-step density of the action flown; noise_hold 1 is the paper's per-step
-    draw, bit for bit the default. The Beta's held key gives consecutive samples that move with the
+    log-probability is the per-step density of the action flown; the default (noise_hold 1, the
+    paper's) draws every step. The Beta's held key gives consecutive samples that move with the
     mean only (a correlation near 1), where per-step draws are independent (near 0)."""
     env_params = EscapeEnv().default_params(scenario)
 
-    def roll(**kw):
-        cfg = dataclasses.replace(TINY, rollout_steps=16, minibatches=1, **kw)
+    def roll(cfg):
         ppo = PPO(cfg, EscapeEnv())
         ts = ppo.init(jax.random.PRNGKey(0), env_params, cfg.schedule)
         _, traj = jax.jit(ppo.rollout)(ts, env_params)
         mean, spread, _ = ppo.policy(ts.params, ts.obs_norm, traj.obs, ts.update)
         np.testing.assert_allclose(np.asarray(ppo.log_prob(mean, spread, traj.action)), np.asarray(traj.log_prob),
                                    rtol=1e-5, atol=1e-5)
-        return ppo, traj, mean, spread
+        return traj, None if ppo.beta else np.asarray((traj.action - mean) / jnp.exp(spread))
 
-    _, traj, mean, spread = roll(noise_hold=4)
-    eps = np.asarray((traj.action - mean) / jnp.exp(spread))  # (16 steps, envs, 2)
+    assert TINY.rollout_steps == 16 and PPOConfig(noise_hold=1) == PPOConfig()
+    _, eps = roll(dataclasses.replace(TINY, noise_hold=4))  # (16 steps, envs, 2)
     windows = eps.reshape(4, 4, *eps.shape[1:])
     np.testing.assert_allclose(windows, np.broadcast_to(windows[:, :1], windows.shape), rtol=0, atol=1e-4)
     assert np.all(np.abs(np.diff(windows[:, 0], axis=0)) > 1e-3)  # a fresh draw per window
-    _, paper, _, _ = roll(noise_hold=1)
-    _, default, _, _ = roll()
-    np.testing.assert_array_equal(np.asarray(paper.action), np.asarray(default.action))
-    e1 = np.asarray((paper.action - mean) / jnp.exp(spread))
+    _, e1 = roll(TINY)
     assert np.all(np.abs(np.diff(e1, axis=0)) > 1e-6)  # the default draws every step
 
     def lag_one_correlation(traj):
         a = np.asarray(traj.action)[:, :, 0]
         return np.corrcoef(a[:-1].ravel(), a[1:].ravel())[0, 1]
 
-    beta = dict(distribution="beta", init_concentration=1.0)
-    held = roll(noise_hold=16, **beta)[1]
-    fresh = roll(**beta)[1]
-    assert lag_one_correlation(held) > 0.99 and abs(lag_one_correlation(fresh)) < 0.3
+    held, _ = roll(dataclasses.replace(BETA, noise_hold=16))
+    assert lag_one_correlation(held) > 0.99 and abs(lag_one_correlation(beta_rollout[3])) < 0.3
     for bad in (0, 3, 2.0, True):
         with pytest.raises(ValueError, match=f"ppo.noise_hold = {bad!r} must be a positive integer that divides"):
             PPOConfig(noise_hold=bad)
     assert "noise_hold" not in PPOConfig().to_dict() and PPOConfig(noise_hold=4).to_dict()["noise_hold"] == 4
 
 
-def test_saturation_penalty_acts_on_the_pre_tanh_output(scenario):
+def test_saturation_penalty_acts_on_the_pre_tanh_output(beta_rollout):
     """saturation_coef (the Beta's): the loss grows by coef * mean(sum(relu(|atanh m| - bound)^2)) over
     the batch's means, and its gradient on the output layer's bias is coef * mean(2 relu(|z| - bound)
     sign z), with no tanh' factor: at means of 0.99-0.9999, where tanh' is 1e-2 to 1e-4, the push
     back is as strong as at the bound. Refused with the Gaussian and below 0."""
-    cfg = dataclasses.replace(TINY, distribution="beta", init_concentration=1.0)
-    on = PPO(dataclasses.replace(cfg, saturation_coef=0.7, saturation_bound=1.5), EscapeEnv())
-    off = PPO(cfg, EscapeEnv())
-    env_params = on.env.default_params(scenario)
-    ts = off.init(jax.random.PRNGKey(0), env_params, cfg.schedule)
-    _, traj = jax.jit(off.rollout)(ts, env_params)
+    off, ts, _, traj = beta_rollout
+    on = PPO(dataclasses.replace(BETA, saturation_coef=0.7, saturation_bound=1.5), EscapeEnv())
     actor = ts.params["actor"]["params"]["MLP_0"]
     last = sorted(actor)[-1]
     big = {**actor, last: {"kernel": actor[last]["kernel"] * 400.0, "bias": actor[last]["bias"] + 3.0}}
