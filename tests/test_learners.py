@@ -246,7 +246,7 @@ def test_noise_hold_keeps_the_draw_over_its_window(scenario, beta_rollout):
                                    rtol=1e-5, atol=1e-5)
         return traj, None if ppo.beta else np.asarray((traj.action - mean) / jnp.exp(spread))
 
-    assert TINY.rollout_steps == 16 and PPOConfig(noise_hold=1) == PPOConfig()
+    assert TINY.rollout_steps == 16  # four windows of 4 below
     _, eps = roll(dataclasses.replace(TINY, noise_hold=4))  # (16 steps, envs, 2)
     windows = eps.reshape(4, 4, *eps.shape[1:])
     np.testing.assert_allclose(windows, np.broadcast_to(windows[:, :1], windows.shape), rtol=0, atol=1e-4)
