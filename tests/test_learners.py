@@ -270,7 +270,8 @@ def test_saturation_penalty_acts_on_the_pre_tanh_output(beta_rollout):
     """saturation_coef (the Beta's): the loss grows by coef * mean(sum(relu(|atanh m| - bound)^2)) over
     the batch's means, and its gradient on the output layer's bias is coef * mean(2 relu(|z| - bound)
     sign z), with no tanh' factor: at means of 0.99-0.9999, where tanh' is 1e-2 to 1e-4, the push
-    back is as strong as at the bound. Refused with the Gaussian and below 0."""
+    back is as strong as at the bound; with final_saturation_coef the weight moves to it over the
+    first anneal_fraction of the run. Refused with the Gaussian and below 0."""
     off, ts, _, traj = beta_rollout
     on = PPO(dataclasses.replace(BETA, saturation_coef=0.7, saturation_bound=1.5), EscapeEnv())
     actor = ts.params["actor"]["params"]["MLP_0"]
@@ -289,6 +290,21 @@ def test_saturation_penalty_acts_on_the_pre_tanh_output(beta_rollout):
     grad = lambda ppo: jax.grad(lambda p: loss(ppo, p))(params)["actor"]["params"]["MLP_0"][last]["bias"]  # noqa: E731
     np.testing.assert_allclose(np.asarray(grad(on) - grad(off)), 0.7 * np.mean(2 * excess * np.sign(z), axis=0),
                                rtol=2e-3, atol=1e-6)
+    # final_saturation_coef: the weight moves linearly to it over the first anneal_fraction of the run
+    penalty = np.mean(np.sum(excess**2, -1))
+    cfg = dataclasses.replace(BETA, saturation_coef=0.7, saturation_bound=1.5, final_saturation_coef=0.1,
+                              anneal_fraction=0.5)
+    annealed = PPO(cfg, EscapeEnv())
+    quarter = cfg.num_updates // 4
+    assert 4 * quarter * cfg.batch_size == cfg.total_steps  # a quarter of the run: half of the anneal
+    for update, weight in ((0, 0.7), (quarter, 0.4), (cfg.num_updates, 0.1)):
+        on_u = annealed.loss(params, ts.obs_norm, batch, adv, targets, jnp.int32(update))[0]
+        off_u = off.loss(params, ts.obs_norm, batch, adv, targets, jnp.int32(update))[0]
+        assert float(on_u - off_u) == pytest.approx(weight * penalty, rel=1e-3), update
+    with pytest.raises(ValueError, match="final_saturation_coef = 0.1 is the Beta policy's"):
+        PPOConfig(final_saturation_coef=0.1)
+    with pytest.raises(ValueError, match="final_saturation_coef = -0.1 must be a number >= 0 or None"):
+        PPOConfig(distribution="beta", final_saturation_coef=-0.1)
     with pytest.raises(ValueError, match="saturation_coef = 0.5 is the Beta policy's"):
         PPOConfig(saturation_coef=0.5)
     with pytest.raises(ValueError, match="saturation_bound = 0.0 must be a positive number"):

@@ -95,6 +95,11 @@ class PPOConfig(LearnerConfig):
     trap, docs/training.md). The penalty keeps |m| <= tanh(saturation_bound) in effect (0.964 at 2)."""
     saturation_bound: float = 2.0
     """distribution "beta": the pre-tanh bound of saturation_coef's penalty (> 0)."""
+    final_saturation_coef: float | None = None
+    """distribution "beta": None keeps the penalty's weight at saturation_coef throughout; a number
+    is the weight it moves to, linearly over the first `anneal_fraction` of the run, then held. The penalty pushes every mean beyond the bound back toward a weaker command, whatever the
+    return says: it takes runs off the full pull, and at the cliff it pushes on toward less pull,
+    faster and closer (measured, docs/training.md, "The seeds the floor-at--1 recipe loses")."""
     init_concentration: float = 2.0
     """distribution "beta": the concentration kappa at the start (2: uniform on the range at a mean
     of 0; below 2 the mass leans to the limits, as a clipped wide Gaussian's); learned after, unless
@@ -168,7 +173,7 @@ class PPOConfig(LearnerConfig):
         if self.batch_size % self.minibatches:
             raise ValueError(f"ppo.minibatches = {self.minibatches} must divide the batch, num_envs * "
                              f"rollout_steps ({self.batch_size})")
-        for name in ("final_log_std", "final_ramp_m", "final_pe_weight"):  # the annealed targets
+        for name in ("final_log_std", "final_ramp_m", "final_pe_weight", "final_saturation_coef"):  # annealed targets
             v = getattr(self, name)
             if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
                 raise ValueError(f"ppo.{name} = {v!r} must be a number or None")
@@ -194,7 +199,7 @@ class PPOConfig(LearnerConfig):
                 raise ValueError(f"ppo.{name} = {v!r} must be a positive number" + (" or None" if none else ""))
         other = {"beta": ("final_log_std", "init_log_std", "bound_coef"),  # the other policy's options,
                  "gaussian": ("init_concentration", "final_concentration", "saturation_coef",
-                              "saturation_bound")}[self.distribution]  # at their defaults
+                              "saturation_bound", "final_saturation_coef")}[self.distribution]  # at their defaults
         defaults = {f.name: f.default for f in fields(self)}
         for name in other:
             if getattr(self, name) != defaults[name]:
@@ -209,6 +214,8 @@ class PPOConfig(LearnerConfig):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0.0 if low is None else v > low):
                 raise ValueError(f"ppo.{name} = {v!r} must be a " + ("number >= 0" if low is None else "positive number"))
+        if self.final_saturation_coef is not None and not self.final_saturation_coef >= 0.0:
+            raise ValueError(f"ppo.final_saturation_coef = {self.final_saturation_coef!r} must be a number >= 0 or None")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
@@ -219,7 +226,7 @@ class PPOConfig(LearnerConfig):
 
     def to_dict(self, schedule: bool = False) -> dict:
         d = super().to_dict(schedule)
-        for name, paper in (("distribution", "gaussian"), ("noise_hold", 1)):
+        for name, paper in (("distribution", "gaussian"), ("noise_hold", 1), ("final_saturation_coef", None)):
             if d[name] == paper:  # the default: the config runs recorded before the option
                 del d[name]
         return d
@@ -484,10 +491,12 @@ class PPO:
         total = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
         if c.bound_coef:
             total = total + c.bound_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(mean) - 1.0) ** 2, axis=-1))
-        if c.saturation_coef:  # the Beta's mean is tanh(z); atanh is exact while the penalty keeps |z| small
-            z = jnp.arctanh(jnp.clip(mean, -1.0 + 1e-6, 1.0 - 1e-6))
-            total = total + c.saturation_coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(z) - c.saturation_bound) ** 2,
-                                                                 axis=-1))
+        if c.saturation_coef or c.final_saturation_coef:  # the Beta's mean is tanh(z); atanh is exact while
+            z = jnp.arctanh(jnp.clip(mean, -1.0 + 1e-6, 1.0 - 1e-6))  # the penalty keeps |z| small
+            coef = c.saturation_coef
+            if c.final_saturation_coef is not None and update is not None:
+                coef = self.annealed(update, c.saturation_coef, c.final_saturation_coef)
+            total = total + coef * jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(z) - c.saturation_bound) ** 2, axis=-1))
         if c.mean_coef:
             total = total + c.mean_coef * jnp.mean(jnp.sum(mean**2, axis=-1))
         return total, (policy_loss, value_loss, entropy, approx_kl(logratio), clip_fraction(ratio, c.clip_eps))
