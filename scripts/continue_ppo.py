@@ -57,7 +57,8 @@ def main() -> int:
     if not args.lr > 0:
         parser.error(f"--lr {args.lr} must be positive")
     if not -1.0 <= args.multiplier <= 0.62:
-        parser.error(f"--multiplier {args.multiplier} must be in [-1, 0.62] (every escape then pays more than any capture)")
+        parser.error(f"--multiplier {args.multiplier} must be in [-1, 0.62] (every escape then pays more than "
+                     "any capture)")
     for hold in args.noise_hold:
         try:
             flights = continue_ppo(args.run, args.updates, args.lr, args.multiplier, hold)

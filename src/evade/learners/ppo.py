@@ -97,9 +97,11 @@ class PPOConfig(LearnerConfig):
     """distribution "beta": the pre-tanh bound of saturation_coef's penalty (> 0)."""
     final_saturation_coef: float | None = None
     """distribution "beta": None keeps the penalty's weight at saturation_coef throughout; a number
-    is the weight it moves to, linearly over the first `anneal_fraction` of the run, then held. The penalty pushes every mean beyond the bound back toward a weaker command, whatever the
-    return says: it takes runs off the full pull, and at the cliff it pushes on toward less pull,
-    faster and closer (measured, docs/training.md, "The seeds the floor-at--1 recipe loses")."""
+    is the weight it moves to, linearly over the first `anneal_fraction` of the run, then held. The
+    penalty pushes every mean beyond the bound back toward a weaker command whatever the return
+    says; it takes runs off the full pull early, and was annealed out to see whether it is what
+    keeps captured runs captured late: it is not (docs/training.md, "The seeds the floor-at--1
+    recipe loses")."""
     init_concentration: float = 2.0
     """distribution "beta": the concentration kappa at the start (2: uniform on the range at a mean
     of 0; below 2 the mass leans to the limits, as a clipped wide Gaussian's); learned after, unless
@@ -215,7 +217,8 @@ class PPOConfig(LearnerConfig):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0.0 if low is None else v > low):
                 raise ValueError(f"ppo.{name} = {v!r} must be a " + ("number >= 0" if low is None else "positive number"))
         if self.final_saturation_coef is not None and not self.final_saturation_coef >= 0.0:
-            raise ValueError(f"ppo.final_saturation_coef = {self.final_saturation_coef!r} must be a number >= 0 or None")
+            raise ValueError(f"ppo.final_saturation_coef = {self.final_saturation_coef!r} must be a number >= 0 "
+                             "or None")
         if not 0.0 < self.anneal_fraction <= 1.0:
             raise ValueError(f"ppo.anneal_fraction = {self.anneal_fraction!r} must be in (0, 1]")
         for name in ("gae_lambda", "clip_eps"):
